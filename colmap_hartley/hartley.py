@@ -55,22 +55,30 @@ DEFAULT_MIN_CONDITIONING = 1e-7
 #: sigma3 / sigma2 of the normalised F above which it is not a fundamental matrix (status invalid).
 RANK_TOLERANCE = 1e-6
 
-# Eq. (9).
+# Eq. (9). E permutes and negates columns: V = W E is [-w2, w1, w3].
 _E = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
-# Laplace expansion of a 4 x 4 determinant along rows (0, 1): column pairs, complementary pairs, signs.
-_PAIRS = np.array([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)])
-_COMPLEMENTS = np.array([(2, 3), (1, 3), (1, 2), (0, 3), (0, 2), (0, 1)])
+# 2 x 2 minors of two rows of a 4 x 4 matrix, over the column pairs in this order. The complement of
+# pair k is pair 5 - k; the signs are those of the Laplace expansion along two rows.
+_PAIR_J = np.array([0, 0, 0, 1, 1, 2])
+_PAIR_K = np.array([1, 2, 3, 2, 3, 3])
 _SIGNS = np.array([1.0, -1.0, 1.0, 1.0, -1.0, 1.0])
+# The cofactor of column c is a 3 x 3 determinant over the other columns (i, j, k), expanded along
+# one row: the minors of (j, k), (i, k), (i, j) of the two remaining rows.
+_OTHER = np.array([[j for j in range(4) if j != c] for c in range(4)])
+_PAIR_INDEX = {(int(j), int(k)): n for n, (j, k) in enumerate(zip(_PAIR_J, _PAIR_K))}
+_OTHER_MINORS = np.array([[_PAIR_INDEX[(o[1], o[2])], _PAIR_INDEX[(o[0], o[2])], _PAIR_INDEX[(o[0], o[1])]]
+                          for o in _OTHER.tolist()])
+_COLUMN_SIGNS = np.array([1.0, -1.0, 1.0, -1.0])[:, None]
 
-# Rows of M1 and Mx are ordered as the entries f11, f12, f21, f22 (eq. 23), 0-based (p, q) here.
+# Rows of M1 and Mx are the entries f11, f12, f21, f22 (eq. 23): their (p, q), 0-based.
 _ROW_P = np.array([0, 0, 1, 1])
 _ROW_Q = np.array([0, 1, 0, 1])
+# The entries of f and g that eq. (25) reads: (3, 1), (3, 2), (1, 3), (2, 3), 0-based.
+_ENTRY_P = np.array([2, 2, 0, 1])
+_ENTRY_Q = np.array([0, 1, 2, 2])
 
-# Minors of a 4 x 4 matrix for its cofactors: the rows and columns kept when one is removed.
-_KEEP = np.array([[j for j in range(4) if j != i] for i in range(4)])
-
-_CHUNK = 8192  # batch items processed at once: keeps the temporaries in cache
+_CHUNK = 4096  # batch items processed at once: the temporaries stay in cache
 
 
 @dataclass(frozen=True)
@@ -110,125 +118,95 @@ class RelativePose:
 
 
 # ---------------------------------------------------------------------------------------------
-# Small vectorised linear algebra: every function works on a batch (leading axis N).
+# Small linear algebra on many matrices at once, stored "structure of arrays": the batch axis is
+# LAST (a vector is [3, N], a matrix [3, 3, N]), so that every operation runs over contiguous
+# length-N rows. LAPACK's per-call overhead on 3 x 3 matrices would cost more than the algorithm.
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross products of [..., 3] arrays (np.cross is slow on many small vectors)."""
-    return np.stack(
-        [
-            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
-        ],
-        axis=-1,
-    )
+    """Cross products of [3, N] vectors."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
+    n = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     return v / np.where(n > 0, n, 1.0)
 
 
 def _null_vector(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit null vector of rank-2 3 x 3 matrices from the rows' cross products.
-
-    Also returns the squared Frobenius norm of the cofactor matrix (sum of the three cross
-    products' squared norms), which the rank test needs.
-    """
-    c = np.stack(
-        [_cross(rows[:, 0], rows[:, 1]), _cross(rows[:, 0], rows[:, 2]), _cross(rows[:, 1], rows[:, 2])],
-        axis=1,
-    )
-    norms = np.sum(c * c, axis=-1)
-    best = np.argmax(norms, axis=1)
-    n = c[np.arange(len(c)), best]
-    return _unit(n), np.sum(norms, axis=1)
+    """Unit null vector of rank-2 3 x 3 matrices ([3, 3, N], rows first) from the rows' cross products
+    (the largest of the three), and the squared Frobenius norm of the cofactor matrix."""
+    c01, c02, c12 = _cross(rows[0], rows[1]), _cross(rows[0], rows[2]), _cross(rows[1], rows[2])
+    n01, n02, n12 = (np.einsum("in,in->n", c, c) for c in (c01, c02, c12))
+    n = np.where(n01 >= np.maximum(n02, n12), c01, np.where(n02 >= n12, c02, c12))
+    return _unit(n), n01 + n02 + n12
 
 
 def _complement_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit vectors b1, b2 with [b1, b2, n] a rotation (det +1)."""
-    axis = np.argmin(np.abs(n), axis=1)
-    e = np.zeros_like(n)
-    e[np.arange(len(n)), axis] = 1.0
-    b1 = _unit(_cross(n, e))
+    """Unit vectors b1, b2 with [b1, b2, n] a rotation (det +1): b1 = n x e for the axis e most
+    orthogonal to n, b2 = n x b1."""
+    a = np.abs(n)
+    zero = np.zeros_like(n[0])
+    ex = _cross(n, np.array([zero + 1, zero, zero]))
+    ey = _cross(n, np.array([zero, zero + 1, zero]))
+    ez = _cross(n, np.array([zero, zero, zero + 1]))
+    b1 = _unit(np.where((a[0] <= a[1]) & (a[0] <= a[2]), ex, np.where(a[1] <= a[2], ey, ez)))
     return b1, _cross(n, b1)
 
 
 def _svd_rank2(G: np.ndarray):
-    """SVD G = U diag(r, s, 0) W^T of rank-2 3 x 3 matrices with det(U) = det(W) = +1.
+    """SVD G = U diag(r, s, 0) W^T of rank-2 matrices [3, 3, N] with det(U) = det(W) = +1.
 
-    Closed form instead of LAPACK (whose per-matrix overhead dominates on millions of 3 x 3
-    matrices): the null vectors from cross products, then the 2 x 2 SVD of G restricted to their
-    orthogonal complements. Returns U, r, s, W, and sigma3 / sigma2 as estimated from det(G).
+    Closed form: the null vectors from cross products, then the 2 x 2 SVD of G restricted to their
+    orthogonal complements. Returns U, r, s, W ([3, 3, N]: U[i, j] is row i, column j) and sigma3 /
+    sigma2 as estimated from det(G).
     """
     w3, adj2 = _null_vector(G)  # G w3 = 0
-    u3, _ = _null_vector(np.swapaxes(G, 1, 2))  # u3^T G = 0
+    u3, _ = _null_vector(G.transpose(1, 0, 2))  # u3^T G = 0
     a1, a2 = _complement_basis(u3)
     b1, b2 = _complement_basis(w3)
-    Gb1 = np.einsum("nij,nj->ni", G, b1)
-    Gb2 = np.einsum("nij,nj->ni", G, b2)
-    a = np.sum(a1 * Gb1, axis=1)
-    b = np.sum(a1 * Gb2, axis=1)
-    c = np.sum(a2 * Gb1, axis=1)
-    d = np.sum(a2 * Gb2, axis=1)
+    Gb1 = np.einsum("ijn,jn->in", G, b1)
+    Gb2 = np.einsum("ijn,jn->in", G, b2)
+    a, b = np.einsum("in,in->n", a1, Gb1), np.einsum("in,in->n", a1, Gb2)
+    c, d = np.einsum("in,in->n", a2, Gb1), np.einsum("in,in->n", a2, Gb2)
     # 2 x 2 SVD [[a, b], [c, d]] = Rot(phi) diag(sx, sy) Rot(theta), from its conformal and
-    # anti-conformal parts.
+    # anti-conformal parts (sx >= |sy|).
     e_, f_, g_, h_ = (a + d) / 2, (a - d) / 2, (c + b) / 2, (c - b) / 2
     q, p = np.hypot(e_, h_), np.hypot(f_, g_)
     sx, sy = q + p, q - p
     alpha, beta = np.arctan2(g_, f_), np.arctan2(h_, e_)
     theta, phi = (beta - alpha) / 2, (beta + alpha) / 2
     cp, sp, ct, st = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta)
-    flip = np.where(sy < 0, -1.0, 1.0)  # make s >= 0; the sign moves into U's second column
-    U = np.stack([cp[:, None] * a1 + sp[:, None] * a2, flip[:, None] * (cp[:, None] * a2 - sp[:, None] * a1),
-                  flip[:, None] * u3], axis=2)  # flipping u3 too keeps det(U) = +1
-    # Right singular vectors: Rot(theta) = Rr^T, so Rr = Rot(-theta).
-    W = np.stack([ct[:, None] * b1 - st[:, None] * b2, st[:, None] * b1 + ct[:, None] * b2, w3], axis=2)
+    flip = np.where(sy < 0, -1.0, 1.0)  # s = |sy|: the sign moves into U's 2nd column, and into u3
+    U = np.stack([cp * a1 + sp * a2, flip * (cp * a2 - sp * a1), flip * u3], axis=1)  # keeps det +1
+    W = np.stack([ct * b1 - st * b2, st * b1 + ct * b2, w3], axis=1)  # Rot(theta) = W2^T
     r, s = sx, np.abs(sy)
-    det = np.einsum("ni,ni->n", G[:, 0], _cross(G[:, 1], G[:, 2]))
-    # ||adj G||_F^2 = s1^2 s2^2 + ... and det = s1 s2 s3, so s3/s2 ~ |det| s1 / ||adj G||^2.
+    det = np.einsum("in,in->n", G[0], _cross(G[1], G[2]))
+    # ||adj G||_F^2 = s1^2 s2^2 + s1^2 s3^2 + s2^2 s3^2 and det = s1 s2 s3: s3/s2 ~ |det| s1 / ||adj||^2.
     rank_ratio = np.abs(det) * r / np.where(adj2 > 0, adj2, np.inf)
     return U, r, s, W, rank_ratio
 
 
-def _cofactor_null_vector(A: np.ndarray) -> np.ndarray:
-    """Null vectors of singular 4 x 4 matrices: the best-scaled row of the cofactor matrix."""
-    # minors[n, j, i] = A without row j and column i (3 x 3).
-    minors = A[:, _KEEP[:, None, :, None], _KEEP[None, :, None, :]]
-    m = minors
-    det3 = (
-        m[..., 0, 0] * (m[..., 1, 1] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 1])
-        - m[..., 0, 1] * (m[..., 1, 0] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 0])
-        + m[..., 0, 2] * (m[..., 1, 0] * m[..., 2, 1] - m[..., 1, 1] * m[..., 2, 0])
-    )
-    signs = (-1.0) ** np.add.outer(np.arange(4), np.arange(4))
-    C = det3 * signs  # C[n, j, i]: cofactor; A @ C[n, j] = e_j det(A) = 0
-    best = np.argmax(np.sum(C * C, axis=2), axis=1)
-    return C[np.arange(len(C)), best]
+def _minor_quadratics(A0, A1, B0, B1):
+    """2 x 2 minors of the rows (A0 - x B0, A1 - x B1) ([4, N] each) over the column pairs, as
+    quadratics c0 + c1 x + c2 x^2 ([6, N] each)."""
+    j, k = _PAIR_J, _PAIR_K
+    a0j, a0k, a1j, a1k = A0[j], A0[k], A1[j], A1[k]
+    b0j, b0k, b1j, b1k = B0[j], B0[k], B1[j], B1[k]
+    c0 = a0j * a1k - a0k * a1j
+    c1 = b0k * a1j + a0k * b1j - a0j * b1k - b0j * a1k
+    c2 = b0j * b1k - b0k * b1j
+    return c0, c1, c2
 
 
-def _det_coefficients(M1: np.ndarray, Mx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """a1 and a3 of p(x) = det(M1 - x Mx) = a1 x + a3 x^3 (step 3), exactly.
-
-    Laplace expansion along rows (0, 1): each 2 x 2 minor of M1 - x Mx is a quadratic in x, and
-    the determinant a sum of products of such quadratics. The coefficients of x^0, x^2 and x^4,
-    which the paper's identities make vanish, are not needed.
-    """
-
-    def minor_quadratics(rows, cols):
-        A0, A1 = M1[:, rows[0]][:, cols], M1[:, rows[1]][:, cols]  # [N, 6, 2]
-        B0, B1 = Mx[:, rows[0]][:, cols], Mx[:, rows[1]][:, cols]
-        c0 = A0[..., 0] * A1[..., 1] - A0[..., 1] * A1[..., 0]
-        c1 = -(A0[..., 0] * B1[..., 1] + B0[..., 0] * A1[..., 1] - A0[..., 1] * B1[..., 0] - B0[..., 1] * A1[..., 0])
-        c2 = B0[..., 0] * B1[..., 1] - B0[..., 1] * B1[..., 0]
-        return c0, c1, c2
-
-    t0, t1, t2 = minor_quadratics((0, 1), _PAIRS)
-    d0, d1, d2 = minor_quadratics((2, 3), _COMPLEMENTS)
-    a1 = np.sum(_SIGNS * (t0 * d1 + t1 * d0), axis=1)
-    a3 = np.sum(_SIGNS * (t1 * d2 + t2 * d1), axis=1)
-    return a1, a3
+def _cofactor_rows(row_a: np.ndarray, row_b: np.ndarray, minors: np.ndarray):
+    """(-1)^c times the 3 x 3 determinants of columns != c expanded along row_a, resp. row_b, with the
+    2 x 2 minors [6, N] of the two other rows: cofactor rows of a 4 x 4 matrix up to a row sign."""
+    m = minors[_OTHER_MINORS]  # [4, 3, N]
+    ra, rb = row_a[_OTHER], row_b[_OTHER]
+    ca = (ra[:, 0] * m[:, 0] - ra[:, 1] * m[:, 1] + ra[:, 2] * m[:, 2]) * _COLUMN_SIGNS
+    cb = (rb[:, 0] * m[:, 0] - rb[:, 1] * m[:, 1] + rb[:, 2] * m[:, 2]) * _COLUMN_SIGNS
+    return ca, cb
 
 
 # ---------------------------------------------------------------------------------------------
@@ -236,49 +214,56 @@ def _det_coefficients(M1: np.ndarray, Mx: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def _magnifications_squared(G: np.ndarray):
-    """Hartley's k1^2 and k2^2 (k = 1 / f) of normalised rank-2 matrices G [N, 3, 3].
+    """Hartley's k1^2 and k2^2 (k = 1 / f) of normalised rank-2 matrices G [3, 3, N].
 
     Returns (k1sq, k2sq, status [N] int8, rank_ratio).
     """
-    n = len(G)
+    n = G.shape[2]
     status = np.zeros(n, np.int8)
     # Step 2: Q = U D W^T with det(U) = det(W) = +1; r, s the two largest singular values; V = W E.
     U, r, s, W, rank_ratio = _svd_rank2(G)
-    V = W @ _E
-    # Step 3: M1 (eq. 23) and Mx (eq. 24); rows are the entries (1,1), (1,2), (2,1), (2,2).
-    Up, Vq = U[:, _ROW_P, :], V[:, _ROW_Q, :]  # [N, 4, 3]: U_p. and V_q. for each row
-    r_, s_ = r[:, None], s[:, None]
-    M1 = np.stack([Up[..., 0] * Vq[..., 2], Up[..., 1] * Vq[..., 2], Up[..., 2] * Vq[..., 2],
-                   r_ * Up[..., 0] * Vq[..., 0] + s_ * Up[..., 1] * Vq[..., 1]], axis=2)
-    Mx = np.stack([-s_ * Up[..., 2] * Vq[..., 0], -r_ * Up[..., 2] * Vq[..., 1],
-                   r_ * Up[..., 1] * Vq[..., 1] + s_ * Up[..., 0] * Vq[..., 0],
-                   r_ * s_ * Up[..., 2] * Vq[..., 2]], axis=2)
-    a1, a3 = _det_coefficients(M1, Mx)
-    # Step 4: the non-zero roots of p(x) are +-sqrt(-a1 / a3); either gives the same k^2 (Prop. 5.3).
+    V = np.stack([-W[:, 1], W[:, 0], W[:, 2]], axis=1)
+    # Step 3: M1 (eq. 23) and Mx (eq. 24), [4 rows, 4 columns, N].
+    Up, Vq = U[_ROW_P], V[_ROW_Q]  # [4, 3, N]: U_p. and V_q. of each row
+    u0, u1, u2, v0, v1, v2 = Up[:, 0], Up[:, 1], Up[:, 2], Vq[:, 0], Vq[:, 1], Vq[:, 2]
+    rs = r * s
+    M1 = np.stack([u0 * v2, u1 * v2, u2 * v2, r * u0 * v0 + s * u1 * v1], axis=1)
+    Mx = np.stack([-s * u2 * v0, -r * u2 * v1, r * u1 * v1 + s * u0 * v0, rs * u2 * v2], axis=1)
+    # p(x) = det(M1 - x Mx) = a1 x + a3 x^3, exactly, by the Laplace expansion along rows (1, 2):
+    # every 2 x 2 minor of M1 - x Mx is a quadratic in x. (The coefficients of x^0, x^2 and x^4
+    # vanish by the paper's three identities and are not needed.)
+    t0, t1, t2 = _minor_quadratics(M1[0], M1[1], Mx[0], Mx[1])
+    d0, d1, d2 = _minor_quadratics(M1[2], M1[3], Mx[2], Mx[3])
+    a1 = _SIGNS @ (t0 * d1[::-1] + t1 * d0[::-1])
+    a3 = _SIGNS @ (t1 * d2[::-1] + t2 * d1[::-1])
+    # Step 4: the non-zero roots are +-sqrt(-a1 / a3); either gives the same k^2 (Prop. 5.3).
     with np.errstate(divide="ignore", invalid="ignore"):
         x2 = -a1 / a3
     real = np.isfinite(x2) & (x2 > 0)
     status[~real] = STATUS_NO_REAL_ROOT
     x = np.sqrt(np.where(real, x2, 1.0))
-    # Step 5: (M1 - x Mx)(alpha, beta, gamma, 1)^T = 0 (eq. 22).
-    nv = _cofactor_null_vector(M1 - x[:, None, None] * Mx)
+    # Step 5: (M1 - x Mx)(alpha, beta, gamma, 1)^T = 0 (eq. 22). Every row of the cofactor matrix of
+    # a singular 4 x 4 matrix is in its null space: take the largest, built from the minors at x.
+    A = M1 - x * Mx
+    c1_, c0_ = _cofactor_rows(A[0], A[1], d0 + x * (d1 + x * d2))
+    c3_, c2_ = _cofactor_rows(A[2], A[3], t0 + x * (t1 + x * t2))
+    C = np.stack([c0_, -c1_, c2_, -c3_])  # [row j, column, N], row signs (-1)^j
+    best = np.argmax(np.einsum("jcn,jcn->jn", C, C), axis=0)
+    nv = np.take_along_axis(C, best[None, None, :], axis=0)[0]
     with np.errstate(divide="ignore", invalid="ignore"):
-        alpha, beta, gamma = nv[:, 0] / nv[:, 3], nv[:, 1] / nv[:, 3], nv[:, 2] / nv[:, 3]
-    # Step 6: X (eq. 16) and X* (eq. 18), then f = U X V^T and g = U X* V^T.
-    zero = np.zeros(n)
-    X = np.stack([np.stack([r, zero, alpha], 1), np.stack([zero, s, beta], 1),
-                  np.stack([zero, zero, gamma], 1)], 1)
-    Xs = np.stack([np.stack([s * gamma, zero, zero], 1), np.stack([zero, r * gamma, zero], 1),
-                   np.stack([-s * alpha, -r * beta, r * s], 1)], 1)
-    Vt = np.swapaxes(V, 1, 2)
-    f = U @ X @ Vt
-    g = U @ Xs @ Vt
+        alpha, beta, gamma = nv[0] / nv[3], nv[1] / nv[3], nv[2] / nv[3]
+    # Step 6: f = U X V^T and g = U X* V^T with X of eq. (16) and X* of eq. (18); only the entries
+    # that eq. (25) reads are formed.
+    up, vq = U[_ENTRY_P], V[_ENTRY_Q]  # [4, 3, N]
+    u0, u1, u2, v0, v1, v2 = up[:, 0], up[:, 1], up[:, 2], vq[:, 0], vq[:, 1], vq[:, 2]
+    f = (alpha * u0 + beta * u1 + gamma * u2) * v2 + r * u0 * v0 + s * u1 * v1
+    g = gamma * (s * u0 * v0 + r * u1 * v1) - u2 * (s * alpha * v0 + r * beta * v1 - rs * v2)
     # Step 7, eq. (25): k2^2 = x g31/f31 = x g32/f32 and k1^2 = f13/(x g13) = f23/(x g23). The two
     # expressions of each agree (Prop. 5.1); their least-squares combination stays defined when one
     # of the entries vanishes.
     with np.errstate(divide="ignore", invalid="ignore"):
-        k2sq = x * (g[:, 2, 0] * f[:, 2, 0] + g[:, 2, 1] * f[:, 2, 1]) / (f[:, 2, 0] ** 2 + f[:, 2, 1] ** 2)
-        k1sq = (f[:, 0, 2] * g[:, 0, 2] + f[:, 1, 2] * g[:, 1, 2]) / (x * (g[:, 0, 2] ** 2 + g[:, 1, 2] ** 2))
+        k2sq = x * (g[0] * f[0] + g[1] * f[1]) / (f[0] * f[0] + f[1] * f[1])
+        k1sq = (f[2] * g[2] + f[3] * g[3]) / (x * (g[2] * g[2] + g[3] * g[3]))
     finite = np.isfinite(k1sq) & np.isfinite(k2sq) & (k1sq != 0) & (k2sq != 0)
     both_negative = finite & (k1sq < 0) & (k2sq < 0)
     mixed = finite & ((k1sq < 0) != (k2sq < 0))  # Prop. 5.2 rules this out but for round-off
@@ -289,40 +274,39 @@ def _magnifications_squared(G: np.ndarray):
 
 
 def _normalise(F: np.ndarray, pp1: np.ndarray, pp2: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """G = S T2^T F T1 S / |.|: origin at the principal points, unit `scale`, unit Frobenius norm.
+    """G = S T2^T F T1 S / |.| ([3, 3, N]): origin at the principal points, unit `scale`, unit norm.
 
     T moves the origin to the principal point (x_pixel = T x_centred), S = diag(scale, scale, 1),
     so that G's focal lengths are f / scale, of order 1.
     """
     G = F.copy()
-    # F T1: column 3 += px1 * column 1 + py1 * column 2; then T2^T (F T1): the same on rows.
-    G[:, :, 2] += pp1[:, 0, None] * G[:, :, 0] + pp1[:, 1, None] * G[:, :, 1]
-    G[:, 2, :] += pp2[:, 0, None] * G[:, 0, :] + pp2[:, 1, None] * G[:, 1, :]
-    G[:, :2, :2] *= scale[:, None, None] ** 2
-    G[:, :2, 2] *= scale[:, None]
-    G[:, 2, :2] *= scale[:, None]
-    norm = np.sqrt(np.sum(G * G, axis=(1, 2)))
-    return G / np.where(norm > 0, norm, 1.0)[:, None, None]
+    # F T1: column 3 += px1 column 1 + py1 column 2; then T2^T (F T1): the same on the rows.
+    G[:, 2] += pp1[0] * G[:, 0] + pp1[1] * G[:, 1]
+    G[2] += pp2[0] * G[0] + pp2[1] * G[1]
+    G[:2, :2] *= scale * scale
+    G[:2, 2] *= scale
+    G[2, :2] *= scale
+    norm = np.sqrt(np.einsum("ijn,ijn->n", G, G))
+    return G / np.where(norm > 0, norm, 1.0)
 
 
 def _conditioning(G: np.ndarray) -> np.ndarray:
-    """|p2^T G p1| of the normalised G: Bougnoux's vanishing factor, bounded by [0, 1]."""
-    return np.abs(G[:, 2, 2])
+    """|p2^T G p1| of the normalised G: Bougnoux's vanishing factor, in [0, 1]."""
+    return np.abs(G[2, 2])
 
 
 def _focal_chunk(F, pp1, pp2, scale, min_conditioning, refine):
-    n = len(F)
+    """The batch solver on one chunk: F [3, 3, N], pp [2, N], scale [N] (all structure of arrays)."""
     valid = (
-        np.all(np.isfinite(F), axis=(1, 2)) & np.all(np.isfinite(pp1), axis=1)
-        & np.all(np.isfinite(pp2), axis=1) & np.isfinite(scale) & (scale > 0)
+        np.all(np.isfinite(F), axis=(0, 1)) & np.all(np.isfinite(pp1), axis=0)
+        & np.all(np.isfinite(pp2), axis=0) & np.isfinite(scale) & (scale > 0)
     )
-    F = np.where(valid[:, None, None], F, np.eye(3))  # placeholders keep the arithmetic quiet
-    pp1 = np.where(valid[:, None], pp1, 0.0)
-    pp2 = np.where(valid[:, None], pp2, 0.0)
-    scale = np.where(valid, scale, 1.0)
+    if not np.all(valid):  # placeholders keep the arithmetic quiet; these are reported invalid
+        F = np.where(valid, F, np.eye(3)[:, :, None])
+        pp1, pp2, scale = np.where(valid, pp1, 0.0), np.where(valid, pp2, 0.0), np.where(valid, scale, 1.0)
     with np.errstate(all="ignore"):
         G = _normalise(F, pp1, pp2, scale)
-        valid &= np.sum(G * G, axis=(1, 2)) > 0.5  # F == 0
+        valid &= np.einsum("ijn,ijn->n", G, G) > 0.5  # F == 0
         conditioning = _conditioning(G)
         k1sq, k2sq, status, rank_ratio = _magnifications_squared(G)
         valid &= rank_ratio <= RANK_TOLERANCE
@@ -332,9 +316,9 @@ def _focal_chunk(F, pp1, pp2, scale, min_conditioning, refine):
             # replacing Q by Q'" (end of 3.2): Q' = K2 Q K1 with K = diag(1, 1, k) (step 8).
             k1, k2 = np.sqrt(np.where(ok, k1sq, 1.0)), np.sqrt(np.where(ok, k2sq, 1.0))
             Gp = G.copy()
-            Gp[:, 2, :] *= k2[:, None]
-            Gp[:, :, 2] *= k1[:, None]
-            Gp /= np.sqrt(np.sum(Gp * Gp, axis=(1, 2)))[:, None, None]
+            Gp[2] *= k2
+            Gp[:, 2] *= k1
+            Gp /= np.sqrt(np.einsum("ijn,ijn->n", Gp, Gp))
             c1, c2, st2, _ = _magnifications_squared(Gp)
             better = ok & (st2 == STATUS_OK)  # the revision is optional: keep pass 1 if it fails
             k1sq = np.where(better, k1sq * c1, k1sq)
@@ -395,7 +379,9 @@ def focal_lengths_batch(
     out = [np.empty(n), np.empty(n), np.empty(n, np.int8), np.empty(n)]
     for lo in range(0, n, _CHUNK):
         sl = slice(lo, lo + _CHUNK)
-        for o, v in zip(out, _focal_chunk(F[sl], pp1[sl], pp2[sl], scale[sl], min_conditioning, refine)):
+        soa = (np.ascontiguousarray(F[sl].transpose(1, 2, 0)), np.ascontiguousarray(pp1[sl].T),
+               np.ascontiguousarray(pp2[sl].T), np.ascontiguousarray(scale[sl]))
+        for o, v in zip(out, _focal_chunk(*soa, min_conditioning, refine)):
             o[sl] = v
     return out[0], out[1], out[2], out[3]
 
