@@ -62,7 +62,6 @@ _E = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 # pair k is pair 5 - k; the signs are those of the Laplace expansion along two rows.
 _PAIR_J = np.array([0, 0, 0, 1, 1, 2])
 _PAIR_K = np.array([1, 2, 3, 2, 3, 3])
-_SIGNS = np.array([1.0, -1.0, 1.0, 1.0, -1.0, 1.0])
 # The cofactor of column c is a 3 x 3 determinant over the other columns (i, j, k), expanded along
 # one row: the minors of (j, k), (i, k), (i, j) of the two remaining rows.
 _OTHER = np.array([[j for j in range(4) if j != c] for c in range(4)])
@@ -128,6 +127,21 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
+# Sums are written out term by term (not einsum or BLAS) so that every item's arithmetic is the same
+# whatever the batch size: a batch gives exactly the numbers of single calls.
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _frobenius2(G: np.ndarray) -> np.ndarray:
+    return _dot(G[0], G[0]) + _dot(G[1], G[1]) + _dot(G[2], G[2])
+
+
+def _signed_sum(t: np.ndarray) -> np.ndarray:
+    """sum_k sign_k t[k] over the six column pairs, signs (+, -, +, +, -, +) of the Laplace expansion."""
+    return ((t[0] - t[1]) + (t[2] + t[3])) + (t[5] - t[4])
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     return v / np.where(n > 0, n, 1.0)
@@ -137,7 +151,7 @@ def _null_vector(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit null vector of rank-2 3 x 3 matrices ([3, 3, N], rows first) from the rows' cross products
     (the largest of the three), and the squared Frobenius norm of the cofactor matrix."""
     c01, c02, c12 = _cross(rows[0], rows[1]), _cross(rows[0], rows[2]), _cross(rows[1], rows[2])
-    n01, n02, n12 = (np.einsum("in,in->n", c, c) for c in (c01, c02, c12))
+    n01, n02, n12 = (_dot(c, c) for c in (c01, c02, c12))
     n = np.where(n01 >= np.maximum(n02, n12), c01, np.where(n02 >= n12, c02, c12))
     return _unit(n), n01 + n02 + n12
 
@@ -165,10 +179,9 @@ def _svd_rank2(G: np.ndarray):
     u3, _ = _null_vector(G.transpose(1, 0, 2))  # u3^T G = 0
     a1, a2 = _complement_basis(u3)
     b1, b2 = _complement_basis(w3)
-    Gb1 = np.einsum("ijn,jn->in", G, b1)
-    Gb2 = np.einsum("ijn,jn->in", G, b2)
-    a, b = np.einsum("in,in->n", a1, Gb1), np.einsum("in,in->n", a1, Gb2)
-    c, d = np.einsum("in,in->n", a2, Gb1), np.einsum("in,in->n", a2, Gb2)
+    Gb1 = G[:, 0] * b1[0] + G[:, 1] * b1[1] + G[:, 2] * b1[2]
+    Gb2 = G[:, 0] * b2[0] + G[:, 1] * b2[1] + G[:, 2] * b2[2]
+    a, b, c, d = _dot(a1, Gb1), _dot(a1, Gb2), _dot(a2, Gb1), _dot(a2, Gb2)
     # 2 x 2 SVD [[a, b], [c, d]] = Rot(phi) diag(sx, sy) Rot(theta), from its conformal and
     # anti-conformal parts (sx >= |sy|).
     e_, f_, g_, h_ = (a + d) / 2, (a - d) / 2, (c + b) / 2, (c - b) / 2
@@ -181,7 +194,7 @@ def _svd_rank2(G: np.ndarray):
     U = np.stack([cp * a1 + sp * a2, flip * (cp * a2 - sp * a1), flip * u3], axis=1)  # keeps det +1
     W = np.stack([ct * b1 - st * b2, st * b1 + ct * b2, w3], axis=1)  # Rot(theta) = W2^T
     r, s = sx, np.abs(sy)
-    det = np.einsum("in,in->n", G[0], _cross(G[1], G[2]))
+    det = _dot(G[0], _cross(G[1], G[2]))
     # ||adj G||_F^2 = s1^2 s2^2 + s1^2 s3^2 + s2^2 s3^2 and det = s1 s2 s3: s3/s2 ~ |det| s1 / ||adj||^2.
     rank_ratio = np.abs(det) * r / np.where(adj2 > 0, adj2, np.inf)
     return U, r, s, W, rank_ratio
@@ -234,8 +247,8 @@ def _magnifications_squared(G: np.ndarray):
     # vanish by the paper's three identities and are not needed.)
     t0, t1, t2 = _minor_quadratics(M1[0], M1[1], Mx[0], Mx[1])
     d0, d1, d2 = _minor_quadratics(M1[2], M1[3], Mx[2], Mx[3])
-    a1 = _SIGNS @ (t0 * d1[::-1] + t1 * d0[::-1])
-    a3 = _SIGNS @ (t1 * d2[::-1] + t2 * d1[::-1])
+    a1 = _signed_sum(t0 * d1[::-1] + t1 * d0[::-1])
+    a3 = _signed_sum(t1 * d2[::-1] + t2 * d1[::-1])
     # Step 4: the non-zero roots are +-sqrt(-a1 / a3); either gives the same k^2 (Prop. 5.3).
     with np.errstate(divide="ignore", invalid="ignore"):
         x2 = -a1 / a3
@@ -248,7 +261,7 @@ def _magnifications_squared(G: np.ndarray):
     c1_, c0_ = _cofactor_rows(A[0], A[1], d0 + x * (d1 + x * d2))
     c3_, c2_ = _cofactor_rows(A[2], A[3], t0 + x * (t1 + x * t2))
     C = np.stack([c0_, -c1_, c2_, -c3_])  # [row j, column, N], row signs (-1)^j
-    best = np.argmax(np.einsum("jcn,jcn->jn", C, C), axis=0)
+    best = np.argmax(C[:, 0] * C[:, 0] + C[:, 1] * C[:, 1] + C[:, 2] * C[:, 2] + C[:, 3] * C[:, 3], axis=0)
     nv = np.take_along_axis(C, best[None, None, :], axis=0)[0]
     with np.errstate(divide="ignore", invalid="ignore"):
         alpha, beta, gamma = nv[0] / nv[3], nv[1] / nv[3], nv[2] / nv[3]
@@ -286,7 +299,7 @@ def _normalise(F: np.ndarray, pp1: np.ndarray, pp2: np.ndarray, scale: np.ndarra
     G[:2, :2] *= scale * scale
     G[:2, 2] *= scale
     G[2, :2] *= scale
-    norm = np.sqrt(np.einsum("ijn,ijn->n", G, G))
+    norm = np.sqrt(_frobenius2(G))
     return G / np.where(norm > 0, norm, 1.0)
 
 
@@ -306,7 +319,7 @@ def _focal_chunk(F, pp1, pp2, scale, min_conditioning, refine):
         pp1, pp2, scale = np.where(valid, pp1, 0.0), np.where(valid, pp2, 0.0), np.where(valid, scale, 1.0)
     with np.errstate(all="ignore"):
         G = _normalise(F, pp1, pp2, scale)
-        valid &= np.einsum("ijn,ijn->n", G, G) > 0.5  # F == 0
+        valid &= _frobenius2(G) > 0.5  # F == 0
         conditioning = _conditioning(G)
         k1sq, k2sq, status, rank_ratio = _magnifications_squared(G)
         valid &= rank_ratio <= RANK_TOLERANCE
@@ -318,7 +331,7 @@ def _focal_chunk(F, pp1, pp2, scale, min_conditioning, refine):
             Gp = G.copy()
             Gp[2] *= k2
             Gp[:, 2] *= k1
-            Gp /= np.sqrt(np.einsum("ijn,ijn->n", Gp, Gp))
+            Gp /= np.sqrt(_frobenius2(Gp))
             c1, c2, st2, _ = _magnifications_squared(Gp)
             better = ok & (st2 == STATUS_OK)  # the revision is optional: keep pass 1 if it fails
             k1sq = np.where(better, k1sq * c1, k1sq)
