@@ -1,0 +1,635 @@
+"""The COLMAP database boundary: checks, backup, readers and the one writer of focal lengths.
+
+Everything here is keyed by IMAGE NAME: COLMAP's image ids depend on the order in which a
+multi-threaded extractor finished, so they differ from run to run.
+
+Why raw ``sqlite3`` and not ``pycolmap.Database`` (verified against pycolmap 4.2.1):
+
+* ``pycolmap.Database.open(path)`` creates the file if it is missing, creates every missing table
+  and migrates older schemas in place (it rewrites ``PRAGMA user_version``). Opening a file only
+  to *look* at it would therefore modify it, so checks and reads use a read-only sqlite3 URI.
+* ``pycolmap.DatabaseTransaction`` runs ``BEGIN TRANSACTION`` on enter and ``END TRANSACTION``
+  (that is, COMMIT) on exit, *also when the block raised*: it has no rollback. A failure half-way
+  through a write would be committed. :func:`write_focal_lengths` therefore uses its own sqlite3
+  connection with ``BEGIN IMMEDIATE`` ... ``COMMIT`` and ``ROLLBACK`` on any exception.
+* COLMAP opens databases with ``journal_mode=WAL`` and ``synchronous=OFF``. In WAL mode recent
+  commits may live in ``<db>-wal`` only, so copying the ``.db`` file alone can lose data: backups
+  use the sqlite3 online-backup API, which reads through the WAL.
+* A ``pycolmap.Database`` that another part of the process keeps open is just another sqlite
+  connection: our write waits up to ``timeout`` seconds for its locks and otherwise fails cleanly.
+
+Blob layouts (COLMAP 4.2.1): ``cameras.params`` float64[num_params]; ``keypoints.data``
+float32[rows, cols] with cols in {2, 4, 6} and x, y first (centre of the top-left pixel at
+(0.5, 0.5)); ``matches.data`` and ``two_view_geometries.data`` uint32[rows, 2], column 0 indexing
+the keypoints of the image with the smaller id; ``two_view_geometries.F`` float64[3, 3] row-major
+with x2^T F x1 = 0 for (image_id1 < image_id2).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import sqlite3
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "BACKUP_SUFFIX",
+    "DatabaseError",
+    "ImageRecord",
+    "PairMatches",
+    "TwoViewConfig",
+    "backup_database",
+    "check_database",
+    "focal_length",
+    "image_pair_to_pair_id",
+    "pair_id_to_image_pair",
+    "principal_point",
+    "read_images",
+    "read_keypoints",
+    "read_verified_pairs",
+    "share_camera",
+    "upgrade_database",
+    "write_focal_lengths",
+]
+
+BACKUP_SUFFIX = ".hartley-backup"
+
+#: COLMAP's pair-id base (``kMaxNumImages`` in COLMAP 4.2.1).
+_MAX_NUM_IMAGES = 2147483647
+
+#: Tables and columns that pycolmap 4.2.1 creates in an empty database (read from
+#: ``Database.open`` on a new file). Extra tables or columns are tolerated.
+REQUIRED_SCHEMA: dict[str, frozenset[str]] = {
+    "cameras": frozenset({"camera_id", "model", "width", "height", "params", "prior_focal_length"}),
+    "images": frozenset({"image_id", "name", "camera_id"}),
+    "rigs": frozenset({"rig_id", "ref_sensor_id", "ref_sensor_type"}),
+    "rig_sensors": frozenset({"rig_id", "sensor_id", "sensor_type", "sensor_from_rig"}),
+    "frames": frozenset({"frame_id", "rig_id"}),
+    "frame_data": frozenset({"frame_id", "data_id", "sensor_id", "sensor_type"}),
+    "keypoints": frozenset({"image_id", "rows", "cols", "data"}),
+    "descriptors": frozenset({"image_id", "type", "rows", "cols", "data"}),
+    "matches": frozenset({"pair_id", "rows", "cols", "data"}),
+    "two_view_geometries": frozenset({"pair_id", "rows", "cols", "data", "config", "F", "E", "H"}),
+    "pose_priors": frozenset({"pose_prior_id", "corr_data_id", "corr_sensor_id", "corr_sensor_type"}),
+}
+#: Tables without which a file is not a COLMAP database at all (any version).
+_COLMAP_CORE_TABLES = ("cameras", "images", "keypoints")
+#: ``PRAGMA user_version`` written by pycolmap 4.2.1 (MakeDatabaseVersionNumber(4, 2, 1, 0)).
+_PYCOLMAP_USER_VERSION = 4020100
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+class DatabaseError(Exception):
+    """A problem with the user's COLMAP database; ``str(err)`` is one line saying what to do."""
+
+
+class TwoViewConfig:
+    """``TwoViewGeometry.config`` values of COLMAP 4.2.1 (``pycolmap.TwoViewGeometryConfiguration``)."""
+
+    UNDEFINED = 0
+    DEGENERATE = 1
+    CALIBRATED = 2
+    UNCALIBRATED = 3
+    PLANAR = 4
+    PANORAMIC = 5
+    PLANAR_OR_PANORAMIC = 6
+    WATERMARK = 7
+    MULTIPLE = 8
+    CALIBRATED_RIG = 9
+
+
+# The pybind enum is the source of truth; fail loudly at import if a new pycolmap renumbers it.
+for _name, _value in vars(TwoViewConfig).items():
+    if _name.isupper():
+        assert int(getattr(pycolmap.TwoViewGeometryConfiguration, _name).value) == _value, _name
+
+
+@dataclass(frozen=True)
+class ImageRecord:
+    """One image row joined with its camera row.
+
+    ``model`` is COLMAP's model name (e.g. ``"SIMPLE_RADIAL"``); ``params`` is the camera's
+    parameter vector in COLMAP's order for that model (see :func:`focal_length`,
+    :func:`principal_point`). ``has_prior_focal_length`` is the camera's
+    ``prior_focal_length`` flag: True means the focal came from EXIF or the user.
+    """
+
+    name: str
+    image_id: int
+    camera_id: int
+    width: int
+    height: int
+    model: str
+    params: tuple[float, ...]
+    has_prior_focal_length: bool
+
+
+@dataclass(frozen=True, eq=False)
+class PairMatches:
+    """Correspondences of one image pair, ordered so that ``name1 < name2``.
+
+    ``matches`` is int64 [M, 2]: column 0 indexes the keypoints of ``name1``, column 1 those of
+    ``name2`` (rows of :func:`read_keypoints`). ``verified_config`` is a :class:`TwoViewConfig`
+    value (``UNDEFINED`` for raw, unverified matches); ``num_inliers`` is ``len(matches)``.
+    ``F`` is COLMAP's fundamental matrix with ``x2^T F x1 = 0`` (x1 in ``name1``, x2 in ``name2``,
+    homogeneous COLMAP pixel coordinates), or None when COLMAP stored none.
+    """
+
+    name1: str
+    name2: str
+    matches: np.ndarray = field(repr=False)
+    verified_config: int
+    num_inliers: int
+    F: np.ndarray | None = field(default=None, repr=False)
+
+
+# --------------------------------------------------------------------------------------------
+# Connections and checks
+
+
+def _connect_ro(path: Path) -> sqlite3.Connection:
+    """Read-only connection: never creates the file, never writes (``mode=ro`` URI)."""
+    return sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True, timeout=10.0)
+
+
+def _columns(conn: sqlite3.Connection, table: str) -> set[str]:
+    return {row[1] for row in conn.execute(f"PRAGMA table_info({table})")}
+
+
+def check_database(path: str | os.PathLike[str]) -> None:
+    """Raise :class:`DatabaseError` unless ``path`` is a COLMAP 4.2.1-style database.
+
+    Rejects a missing path, a directory, a file that is not SQLite, an SQLite file without
+    COLMAP's tables, and a COLMAP database of an older schema (no ``rigs``/``frames``: pycolmap
+    would migrate it in place on open, see :func:`upgrade_database`). Opens the file read-only:
+    it never creates or modifies it.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise DatabaseError(f"database not found: {p} (run feature extraction first or fix the path)")
+    if not p.is_file():
+        raise DatabaseError(f"database path is not a file: {p} (pass the .db file, not its folder)")
+    with open(p, "rb") as fh:
+        magic = fh.read(len(_SQLITE_MAGIC))
+    if magic != _SQLITE_MAGIC:
+        if not magic:
+            raise DatabaseError(f"database file is empty: {p} (delete it and run feature extraction)")
+        raise DatabaseError(f"not an SQLite file: {p} (pass the COLMAP database, e.g. database.db)")
+    try:
+        conn = _connect_ro(p)
+        try:
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+            columns = {t: _columns(conn, t) for t in REQUIRED_SCHEMA if t in tables}
+            (user_version,) = conn.execute("PRAGMA user_version").fetchone()
+        finally:
+            conn.close()
+    except sqlite3.DatabaseError as exc:  # also "file is not a database", "malformed"
+        raise DatabaseError(f"cannot read SQLite database {p}: {exc} (is it corrupt or locked?)") from exc
+
+    missing_core = [t for t in _COLMAP_CORE_TABLES if t not in tables]
+    if missing_core:
+        raise DatabaseError(
+            f"not a COLMAP database: {p} lacks table(s) {', '.join(missing_core)} "
+            "(pass the database written by COLMAP feature extraction)"
+        )
+    missing_tables = sorted(t for t in REQUIRED_SCHEMA if t not in tables)
+    if missing_tables:
+        raise DatabaseError(
+            f"COLMAP database {p} has an older schema (no {', '.join(missing_tables)}); "
+            "upgrade it with colmap_hartley.database.upgrade_database() or by opening it once "
+            "with COLMAP >= 4.0, after keeping a copy"
+        )
+    for table, required in REQUIRED_SCHEMA.items():
+        lacking = sorted(required - columns[table])
+        if lacking:
+            raise DatabaseError(
+                f"unexpected COLMAP schema in {p}: table {table} lacks column(s) {', '.join(lacking)} "
+                "(open it once with COLMAP/pycolmap 4.2 to migrate it, after keeping a copy)"
+            )
+    if user_version > _PYCOLMAP_USER_VERSION:
+        logger.warning(
+            "database %s was written by a newer COLMAP (user_version %d > %d); reading it anyway",
+            p, user_version, _PYCOLMAP_USER_VERSION,
+        )
+
+
+def upgrade_database(path: str | os.PathLike[str]) -> Path:
+    """Back the database up (:func:`backup_database`), then let pycolmap 4.2.1 migrate it in place.
+
+    Returns the backup path. Only for files that :func:`check_database` calls "older schema".
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise DatabaseError(f"database not found: {p} (nothing to upgrade)")
+    backup = backup_database(p, check=False)
+    db = pycolmap.Database.open(str(p))  # migrates tables and user_version
+    db.close()
+    check_database(p)
+    return backup
+
+
+def backup_database(path: str | os.PathLike[str], *, check: bool = True) -> Path:
+    """Make a consistent copy ``<path>.hartley-backup`` next to the database; return its path.
+
+    Policy: the FIRST backup is kept forever. If ``<path>.hartley-backup`` already exists it is
+    returned untouched, because by then the database may already hold this tool's writes and
+    overwriting would destroy the user's original. Delete the backup by hand to take a new one.
+    The copy goes through sqlite3's online-backup API (consistent even with a live WAL) into a
+    temporary file that is renamed into place, so an interrupted backup never leaves a partial
+    file that a later run would mistake for the original.
+    """
+    p = Path(path)
+    if check:
+        check_database(p)
+    backup = p.with_name(p.name + BACKUP_SUFFIX)
+    if backup.exists():
+        logger.info("keeping existing backup %s (the first backup is never overwritten)", backup)
+        return backup
+    tmp = backup.with_name(backup.name + f".tmp-{os.getpid()}")
+    src = _connect_ro(p)
+    try:
+        dst = sqlite3.connect(tmp)
+        try:
+            src.backup(dst)
+        finally:
+            dst.close()
+        os.replace(tmp, backup)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        src.close()
+    logger.info("backed up %s to %s", p, backup)
+    return backup
+
+
+# --------------------------------------------------------------------------------------------
+# Camera models
+
+
+def _model_name(model_id: int) -> str:
+    try:
+        return pycolmap.CameraModelId(int(model_id)).name
+    except (ValueError, TypeError) as exc:
+        raise DatabaseError(f"unknown COLMAP camera model id {model_id} (database from a newer COLMAP?)") from exc
+
+
+def _camera_for(model: str, width: int, height: int, params: Iterable[float]) -> pycolmap.Camera:
+    return pycolmap.Camera(model=model, width=int(width), height=int(height), params=list(params))
+
+
+def _param_idxs(model: str) -> tuple[list[int], list[int]]:
+    """(focal indices, principal-point indices) of ``model``'s params, from pycolmap itself."""
+    cam = pycolmap.Camera(model=model, width=2, height=2)
+    return list(cam.focal_length_idxs()), list(cam.principal_point_idxs())
+
+
+def focal_length(record: ImageRecord) -> float:
+    """The camera's focal length in pixels; for fx/fy models (PINHOLE, OPENCV, ...) their mean.
+
+    Index layout comes from pycolmap (SIMPLE_PINHOLE/SIMPLE_RADIAL/RADIAL: params[0]; PINHOLE/
+    OPENCV/FULL_OPENCV/...: params[0], params[1]).
+    """
+    fidx, _ = _param_idxs(record.model)
+    return float(np.mean([record.params[i] for i in fidx]))
+
+
+def principal_point(record: ImageRecord) -> tuple[float, float]:
+    """(cx, cy) in COLMAP pixel coordinates (image centre = (width/2, height/2))."""
+    _, pidx = _param_idxs(record.model)
+    return float(record.params[pidx[0]]), float(record.params[pidx[1]])
+
+
+# --------------------------------------------------------------------------------------------
+# Readers
+
+
+def pair_id_to_image_pair(pair_id: int) -> tuple[int, int]:
+    """COLMAP's pair id -> (image_id1, image_id2) with image_id1 < image_id2."""
+    image_id2 = pair_id % _MAX_NUM_IMAGES
+    return (pair_id - image_id2) // _MAX_NUM_IMAGES, image_id2
+
+
+def image_pair_to_pair_id(image_id1: int, image_id2: int) -> int:
+    """COLMAP's pair id of an unordered image pair."""
+    a, b = sorted((int(image_id1), int(image_id2)))
+    return a * _MAX_NUM_IMAGES + b
+
+
+def read_images(db_path: str | os.PathLike[str]) -> dict[str, ImageRecord]:
+    """All images of the database with their cameras, keyed by image name."""
+    conn = _connect_ro(Path(db_path))
+    try:
+        rows = conn.execute(
+            "SELECT images.name, images.image_id, images.camera_id, cameras.width, cameras.height, "
+            "cameras.model, cameras.params, cameras.prior_focal_length "
+            "FROM images JOIN cameras ON images.camera_id = cameras.camera_id ORDER BY images.name"
+        ).fetchall()
+    finally:
+        conn.close()
+    out: dict[str, ImageRecord] = {}
+    for name, image_id, camera_id, width, height, model, params, prior in rows:
+        out[name] = ImageRecord(
+            name=name,
+            image_id=int(image_id),
+            camera_id=int(camera_id),
+            width=int(width),
+            height=int(height),
+            model=_model_name(model),
+            params=tuple(float(x) for x in np.frombuffer(params or b"", dtype="<f8")),
+            has_prior_focal_length=bool(prior),
+        )
+    return out
+
+
+def read_keypoints(db_path: str | os.PathLike[str], names: Iterable[str]) -> dict[str, np.ndarray]:
+    """Keypoint positions of the named images: float64 [N, 2] in COLMAP pixel coordinates.
+
+    COLMAP's convention is kept: the centre of the top-left pixel is (0.5, 0.5). Row i is
+    keypoint index i, the index used by matches and by ``Image.points2D``. An image without
+    keypoints maps to an empty [0, 2] array; an unknown name raises :class:`DatabaseError`.
+    """
+    names = list(names)
+    conn = _connect_ro(Path(db_path))
+    try:
+        out: dict[str, np.ndarray] = {}
+        for name in names:
+            row = conn.execute("SELECT image_id FROM images WHERE name = ?", (name,)).fetchone()
+            if row is None:
+                raise DatabaseError(f"image {name!r} is not in database {db_path} (re-run feature extraction)")
+            kp = conn.execute("SELECT rows, cols, data FROM keypoints WHERE image_id = ?", row).fetchone()
+            if kp is None or not kp[0]:
+                out[name] = np.zeros((0, 2), dtype=np.float64)
+                continue
+            nrows, ncols, data = kp
+            arr = np.frombuffer(data, dtype="<f4").reshape(nrows, ncols)
+            out[name] = arr[:, :2].astype(np.float64)
+    finally:
+        conn.close()
+    return out
+
+
+def _matches_blob(rows: int, cols: int, data: bytes | None) -> np.ndarray:
+    if not rows or data is None:
+        return np.zeros((0, 2), dtype=np.int64)
+    return np.frombuffer(data, dtype="<u4").reshape(rows, cols)[:, :2].astype(np.int64)
+
+
+def read_verified_pairs(
+    db_path: str | os.PathLike[str],
+    min_inliers: int = 15,
+    *,
+    include_watermarks: bool = False,
+) -> list[PairMatches]:
+    """Matched image pairs with at least ``min_inliers`` correspondences, sorted by (name1, name2).
+
+    For a pair that has a two-view geometry row, its INLIER matches and config are used (a pair
+    that failed verification, with 0 inliers, is therefore dropped). For a pair with raw matches
+    but no two-view geometry (e.g. matching with verification skipped), the raw matches are
+    returned with ``verified_config = TwoViewConfig.UNDEFINED``. WATERMARK pairs (matches on a
+    logo or timestamp, not on the scene) are left out unless ``include_watermarks``.
+    """
+    conn = _connect_ro(Path(db_path))
+    try:
+        id_to_name = dict(conn.execute("SELECT image_id, name FROM images"))
+        geoms = conn.execute("SELECT pair_id, rows, cols, data, config, F FROM two_view_geometries").fetchall()
+        verified_ids = {g[0] for g in geoms}
+        raw = [
+            (pid, rows, cols, data, TwoViewConfig.UNDEFINED, None)
+            for pid, rows, cols, data in conn.execute("SELECT pair_id, rows, cols, data FROM matches")
+            if pid not in verified_ids
+        ]
+    finally:
+        conn.close()
+    out: list[PairMatches] = []
+    for pair_id, rows, cols, data, config, f_blob in [*geoms, *raw]:
+        if (rows or 0) < min_inliers:
+            continue
+        if config == TwoViewConfig.WATERMARK and not include_watermarks:
+            continue
+        id1, id2 = pair_id_to_image_pair(int(pair_id))
+        if id1 not in id_to_name or id2 not in id_to_name:
+            logger.warning("skipping pair %d: image id(s) not in the images table", pair_id)
+            continue
+        m = _matches_blob(rows, cols, data)
+        F = None
+        if f_blob is not None and len(f_blob) == 72:
+            F = np.frombuffer(f_blob, dtype="<f8").reshape(3, 3).copy()
+            if not np.any(F):
+                F = None
+        name1, name2 = id_to_name[id1], id_to_name[id2]
+        if name2 < name1:  # order by name, not by the run-dependent id
+            name1, name2, m = name2, name1, m[:, ::-1]
+            F = None if F is None else F.T
+        out.append(
+            PairMatches(name1, name2, np.ascontiguousarray(m), int(config), int(len(m)), F)
+        )
+    out.sort(key=lambda pm: (pm.name1, pm.name2))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Writer
+
+
+def _encode_params(model: str, params: np.ndarray, focal: float) -> bytes:
+    """``params`` with every focal entry set to ``focal`` (PINHOLE & co.: fx = fy = f)."""
+    fidx, _ = _param_idxs(model)
+    new = np.array(params, dtype="<f8")
+    new[fidx] = focal
+    return new.tobytes()
+
+
+def write_focal_lengths(
+    db_path: str | os.PathLike[str],
+    focals: Mapping[int, float],
+    *,
+    set_prior: bool,
+    overwrite_priors: bool = False,
+    timeout: float = 10.0,
+) -> list[int]:
+    """Write focal lengths (pixels) into ``cameras.params`` in ONE transaction.
+
+    ``focals`` maps camera_id -> f. Cameras whose ``prior_focal_length`` flag is already set
+    (EXIF or the user's calibration) are skipped, logged, and their ids returned, unless
+    ``overwrite_priors``. Note that a camera written earlier with ``set_prior=True`` counts as a
+    prior on the next call. Models with fx and fy get fx = fy = f; principal point and distortion
+    are kept. ``set_prior=True`` sets the flag on the written cameras, which makes COLMAP trust
+    the focal (P3P instead of P4Pf at registration, CALIBRATED verification of new matches,
+    the global mapper's strict filtering); False leaves the flag as it was (unset).
+
+    The transaction is ``BEGIN IMMEDIATE`` ... ``COMMIT``; any exception (including
+    KeyboardInterrupt) rolls it back and leaves the database unchanged. An unknown camera id,
+    or a non-finite or non-positive focal, raises before anything is committed.
+    Returns the sorted list of skipped camera ids.
+    """
+    p = Path(db_path)
+    check_database(p)
+    for cam_id, f in focals.items():
+        if not (isinstance(f, (int, float, np.floating, np.integer)) and math.isfinite(f) and f > 0):
+            raise ValueError(f"focal length for camera {cam_id} must be a finite positive number, got {f!r}")
+    skipped: list[int] = []
+    # isolation_level=None: no implicit transactions; we issue BEGIN/COMMIT/ROLLBACK ourselves.
+    conn = sqlite3.connect(p, timeout=timeout, isolation_level=None)
+    try:
+        try:
+            conn.execute("BEGIN IMMEDIATE")  # take the write lock now, not at the first UPDATE
+        except sqlite3.OperationalError as exc:
+            raise DatabaseError(
+                f"cannot lock database {p} for writing: {exc} (close COLMAP/other writers and retry)"
+            ) from exc
+        try:
+            for cam_id in sorted(int(c) for c in focals):
+                f = float(focals[cam_id])
+                row = conn.execute(
+                    "SELECT model, params, prior_focal_length FROM cameras WHERE camera_id = ?", (cam_id,)
+                ).fetchone()
+                if row is None:
+                    raise DatabaseError(f"camera id {cam_id} is not in database {p} (stale camera ids?)")
+                model_id, params_blob, prior = row
+                if prior and not overwrite_priors:
+                    skipped.append(cam_id)
+                    continue
+                model = _model_name(model_id)
+                blob = _encode_params(model, np.frombuffer(params_blob or b"", dtype="<f8"), f)
+                conn.execute(
+                    "UPDATE cameras SET params = ?, prior_focal_length = ? WHERE camera_id = ?",
+                    (blob, 1 if (set_prior or prior) else 0, cam_id),
+                )
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+    finally:
+        conn.close()
+    if skipped:
+        logger.info("kept the user's prior focal length of camera(s) %s", skipped)
+    logger.info("wrote %d focal length(s) to %s", len(focals) - len(skipped), p)
+    return skipped
+
+
+def share_camera(
+    db_path: str | os.PathLike[str],
+    names: Iterable[str],
+    focal: float | None = None,
+    *,
+    set_prior: bool = False,
+    timeout: float = 10.0,
+) -> int:
+    """Make the named images use ONE camera (the camera of the first name in sorted order).
+
+    For a set like ``lund`` (one phone, one camera per image after extraction) this lets COLMAP
+    refine one focal instead of letting each image drift. COLMAP 4.2.1 ties cameras to rigs (a
+    rig's reference sensor is a camera, unique per rig), so besides ``images.camera_id`` this
+    moves each image's frame into the shared camera's rig (``frames.rig_id``,
+    ``frame_data.sensor_id``), then deletes the cameras and trivial rigs left without images.
+    All cameras must have the same model and size, and every frame must hold a single image.
+    ``focal`` (pixels), if given, is written to the shared camera (``set_prior`` as in
+    :func:`write_focal_lengths`); if that camera has a user prior, its focal is kept and
+    ``focal`` ignored with a warning. Cameras of the other images are dropped whatever their
+    flags: choose ``names`` accordingly. One transaction: on any exception nothing changes.
+    Returns the shared camera id.
+    Existing two-view geometries are kept (COLMAP's shared-focal verification only runs at
+    matching time).
+    """
+    p = Path(db_path)
+    check_database(p)
+    names = sorted(set(names))
+    if not names:
+        raise ValueError("share_camera needs at least one image name")
+    if focal is not None and not (math.isfinite(focal) and focal > 0):
+        raise ValueError(f"focal length must be a finite positive number, got {focal!r}")
+    camera_sensor = int(pycolmap.SensorType.CAMERA.value)
+    conn = sqlite3.connect(p, timeout=timeout, isolation_level=None)
+    try:
+        try:
+            conn.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as exc:
+            raise DatabaseError(
+                f"cannot lock database {p} for writing: {exc} (close COLMAP/other writers and retry)"
+            ) from exc
+        try:
+            rows = []
+            for name in names:
+                row = conn.execute(
+                    "SELECT images.image_id, images.camera_id, cameras.model, cameras.width, cameras.height, "
+                    "cameras.prior_focal_length FROM images JOIN cameras USING (camera_id) WHERE images.name = ?",
+                    (name,),
+                ).fetchone()
+                if row is None:
+                    raise DatabaseError(f"image {name!r} is not in database {p} (re-run feature extraction)")
+                rows.append(row)
+            target = rows[0][1]
+            if len({r[2:5] for r in rows}) != 1:
+                raise DatabaseError(
+                    f"images to share one camera differ in camera model or size in {p} "
+                    "(only images from one physical camera can share it)"
+                )
+            rig = conn.execute(
+                "SELECT rig_id FROM rigs WHERE ref_sensor_id = ? AND ref_sensor_type = ?", (target, camera_sensor)
+            ).fetchone()
+            if rig is None:
+                raise DatabaseError(f"camera {target} has no rig in {p} (open it once with COLMAP 4.x)")
+            (target_rig,) = rig
+            old_cameras = set()
+            for image_id, camera_id, *_ in rows:
+                if camera_id == target:
+                    continue
+                frame = conn.execute(
+                    "SELECT frame_id FROM frame_data WHERE data_id = ? AND sensor_type = ?", (image_id, camera_sensor)
+                ).fetchone()
+                if frame is None:
+                    raise DatabaseError(f"image id {image_id} has no frame in {p} (open it once with COLMAP 4.x)")
+                (n_data,) = conn.execute("SELECT COUNT(*) FROM frame_data WHERE frame_id = ?", frame).fetchone()
+                if n_data != 1:
+                    raise DatabaseError(f"image id {image_id} is part of a multi-sensor frame (rig) in {p}; not shared")
+                conn.execute("UPDATE images SET camera_id = ? WHERE image_id = ?", (target, image_id))
+                conn.execute(
+                    "UPDATE frame_data SET sensor_id = ? WHERE data_id = ? AND sensor_type = ?",
+                    (target, image_id, camera_sensor),
+                )
+                conn.execute("UPDATE frames SET rig_id = ? WHERE frame_id = ?", (target_rig, frame[0]))
+                old_cameras.add(camera_id)
+            for camera_id in sorted(old_cameras):
+                (still_used,) = conn.execute(
+                    "SELECT COUNT(*) FROM images WHERE camera_id = ?", (camera_id,)
+                ).fetchone()
+                if still_used:
+                    continue
+                for (rig_id,) in conn.execute(
+                    "SELECT rig_id FROM rigs WHERE ref_sensor_id = ? AND ref_sensor_type = ?", (camera_id, camera_sensor)
+                ).fetchall():
+                    (frames_left,) = conn.execute("SELECT COUNT(*) FROM frames WHERE rig_id = ?", (rig_id,)).fetchone()
+                    (sensors,) = conn.execute("SELECT COUNT(*) FROM rig_sensors WHERE rig_id = ?", (rig_id,)).fetchone()
+                    if frames_left == 0 and sensors == 0:
+                        conn.execute("DELETE FROM rigs WHERE rig_id = ?", (rig_id,))
+                conn.execute("DELETE FROM cameras WHERE camera_id = ?", (camera_id,))
+            if focal is not None:
+                model_id, params_blob, prior = conn.execute(
+                    "SELECT model, params, prior_focal_length FROM cameras WHERE camera_id = ?", (target,)
+                ).fetchone()
+                if prior:
+                    logger.warning("camera %d has a user prior focal length: keeping it, not %.1f", target, focal)
+                else:
+                    blob = _encode_params(_model_name(model_id), np.frombuffer(params_blob, dtype="<f8"), float(focal))
+                    conn.execute(
+                        "UPDATE cameras SET params = ?, prior_focal_length = ? WHERE camera_id = ?",
+                        (blob, 1 if set_prior else 0, target),
+                    )
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+    finally:
+        conn.close()
+    logger.info("%d image(s) now share camera %d (%d camera(s) removed)", len(names), target, len(old_cameras))
+    return int(target)

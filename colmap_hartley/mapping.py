@@ -1,0 +1,370 @@
+"""The reconstruction boundary: a hand-built two-view model, bundle adjustment, and COLMAP's mappers.
+
+Frames and conventions (COLMAP's): pixel coordinates with the centre of the top-left pixel at
+(0.5, 0.5); ``cam_from_world`` maps world points into a camera, ``X_cam = R X_world + t``;
+``cam2_from_cam1 = (R, t)`` means ``X2 = R X1 + t``. The two-view model's world frame is the
+camera-1 frame.
+
+Verified against pycolmap 4.2.1:
+
+* A model that COLMAP can continue from must use the DATABASE's camera, rig, frame and image
+  ids, and each image must carry ALL of its database keypoints as ``points2D`` (point2D index =
+  keypoint index), because the mapper looks correspondences up by (image id, keypoint index).
+* Rigs/frames exist in 4.2.1: every image needs a frame (``rec.add_frame``) of a rig
+  (``rec.add_rig``); the pose lives on the frame (``frame.rig_from_world``) and an image only
+  counts after ``rec.register_frame(frame_id)``.
+* ``pycolmap.bundle_adjustment(rec, opts)`` fixes the gauge with the first two registered
+  cameras it meets, so the result is not anchored at camera 1. :func:`build_two_view_reconstruction`
+  builds the problem itself: frame 1 constant and ``BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD``,
+  which then fixes the largest baseline coordinate of frame 2 (the scale).
+* ``pycolmap.incremental_mapping(..., input_path=dir)`` continues from a model on disk; it then
+  writes ONLY model 0, directly into ``output_path`` (without ``input_path`` it writes
+  ``output_path/<i>``). Its ``next_image_callback`` takes no arguments and runs on the
+  mapper thread (keep it short). Ctrl-C is checked about once a second inside that callback.
+* ``pycolmap.global_mapping`` (GLOMAP inside COLMAP) starts from the intrinsics in the
+  database and does NOT calibrate them itself; it logs a warning when fewer than 50 % of the
+  cameras have ``has_prior_focal_length``, and it filters observations of prior-focal cameras
+  with a 2x stricter angular threshold. Focal lengths are refined in its bundle adjustment
+  unless ``refine_focal_length=False``.
+
+Determinism: every entry point takes ``num_threads`` and ``seed``; the seed goes to
+``pycolmap.set_random_seed`` and to every ``random_seed`` option COLMAP exposes (pipeline,
+mapper, triangulator, global mapper, rotation averaging, positioner). Multi-threaded Ceres
+solves are not bit-reproducible, so ``num_threads=1`` is the only fully deterministic setting.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from .database import DatabaseError, check_database, read_images, read_keypoints
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "MappingError",
+    "build_two_view_reconstruction",
+    "continue_incremental",
+    "global_mapping",
+    "incremental_options",
+    "write_reconstruction",
+]
+
+
+class MappingError(RuntimeError):
+    """A reconstruction step could not produce a usable model; ``str(err)`` says why."""
+
+
+def _rigid(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
+    R = np.asarray(R, dtype=np.float64).reshape(3, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError("R must be a proper rotation matrix (R R^T = I, det R = +1)")
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+
+
+def _db_camera_rig_frame(db: pycolmap.Database, image_id: int) -> tuple[pycolmap.Image, pycolmap.Camera, pycolmap.Rig, pycolmap.Frame]:
+    """Database objects of one image; only trivial rigs (one camera, one image per frame)."""
+    image = db.read_image(image_id)
+    camera = db.read_camera(image.camera_id)
+    frame = db.read_frame(image.frame_id)
+    rig = db.read_rig(frame.rig_id)
+    if rig.num_sensors() != 1 or frame.num_data_ids() != 1:
+        raise MappingError(
+            f"image {image.name!r} belongs to a multi-sensor rig/frame; the two-view start only "
+            "supports one camera per frame (run without a rig configuration)"
+        )
+    return image, camera, rig, frame
+
+
+def build_two_view_reconstruction(
+    db_path: str | os.PathLike[str],
+    name1: str,
+    name2: str,
+    focal1: float,
+    focal2: float,
+    R: np.ndarray,
+    t: np.ndarray,
+    points3D: np.ndarray,
+    idx1: np.ndarray,
+    idx2: np.ndarray,
+    *,
+    refine_focal: bool = True,
+    refine_extra_params: bool = False,
+    max_num_iterations: int = 100,
+    num_threads: int = 1,
+) -> pycolmap.Reconstruction:
+    """A two-image COLMAP model in the camera-1 frame, bundle-adjusted.
+
+    Cameras are the database cameras of ``name1``/``name2`` (model, principal point and
+    distortion kept) with focal lengths ``focal1``/``focal2`` (pixels; fx = fy for PINHOLE-like
+    models). If both images share one database camera, ``focal1`` is used and the focal is
+    refined jointly. Camera 1: ``cam_from_world`` = identity. Camera 2: ``cam_from_world`` =
+    ``cam2_from_cam1`` = (R [3, 3], t [3]). ``points3D`` [N, 3] are in the camera-1 frame;
+    point i is observed by keypoint ``idx1[i]`` of image 1 and ``idx2[i]`` of image 2 (indices
+    into :func:`colmap_hartley.database.read_keypoints`).
+
+    Bundle adjustment refines poses, points and, when ``refine_focal``, the focal lengths;
+    principal points stay fixed, as do extra (distortion) parameters unless
+    ``refine_extra_params``. Camera 1 stays at the origin; the scale is fixed by one coordinate
+    of camera 2's translation, so ``|t|`` is preserved up to the refinement of its direction.
+    Raises :class:`MappingError` if the solver reports an unusable solution.
+    """
+    check_database(db_path)
+    if name1 == name2:
+        raise ValueError("the two images must differ")
+    points3D = np.asarray(points3D, dtype=np.float64).reshape(-1, 3)
+    idx1 = np.asarray(idx1, dtype=np.int64).reshape(-1)
+    idx2 = np.asarray(idx2, dtype=np.int64).reshape(-1)
+    if not (len(points3D) == len(idx1) == len(idx2)):
+        raise ValueError(f"points3D, idx1, idx2 lengths differ: {len(points3D)}, {len(idx1)}, {len(idx2)}")
+    for f in (focal1, focal2):
+        if not (np.isfinite(f) and f > 0):
+            raise ValueError(f"focal lengths must be finite and positive, got {f!r}")
+    cam2_from_cam1 = _rigid(R, t)
+
+    records = read_images(db_path)
+    for name in (name1, name2):
+        if name not in records:
+            raise DatabaseError(f"image {name!r} is not in database {db_path} (wrong image name?)")
+    keypoints = read_keypoints(db_path, [name1, name2])
+    for name, idx in ((name1, idx1), (name2, idx2)):
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(keypoints[name])):
+            raise ValueError(f"keypoint index out of range for {name!r} ({len(keypoints[name])} keypoints)")
+
+    rec = pycolmap.Reconstruction()
+    with pycolmap.Database.open(str(db_path)) as db:
+        objs = [_db_camera_rig_frame(db, records[n].image_id) for n in (name1, name2)]
+    poses = [pycolmap.Rigid3d(), cam2_from_cam1]
+    for (db_image, camera, rig, frame), focal, pose, name in zip(objs, (focal1, focal2), poses, (name1, name2)):
+        if not rec.exists_camera(camera.camera_id):
+            # Every focal entry (f, or fx and fy) gets the given focal.
+            params = np.array(camera.params, dtype=np.float64)
+            params[list(camera.focal_length_idxs())] = float(focal)
+            camera.params = params
+            rec.add_camera(camera)
+        if not rec.exists_rig(rig.rig_id):
+            rec.add_rig(rig)
+        frame.rig_from_world = pose  # trivial rig: rig frame == camera frame
+        rec.add_frame(frame)
+        image = pycolmap.Image(
+            name=name, keypoints=keypoints[name], camera_id=camera.camera_id, image_id=db_image.image_id
+        )
+        image.frame_id = frame.frame_id
+        rec.add_image(image)
+        rec.register_frame(frame.frame_id)
+    if objs[0][1].camera_id == objs[1][1].camera_id and focal1 != focal2:
+        logger.info("%s and %s share camera %d: using focal1 = %.1f", name1, name2, objs[0][1].camera_id, focal1)
+
+    image_id1, image_id2 = objs[0][0].image_id, objs[1][0].image_id
+    for xyz, i1, i2 in zip(points3D, idx1, idx2):
+        track = pycolmap.Track()
+        track.add_element(image_id1, int(i1))
+        track.add_element(image_id2, int(i2))
+        rec.add_point3D(xyz, track)
+    logger.info("two-view model %s / %s: %d points, mean reprojection error %.3f px before BA",
+                name1, name2, len(points3D), rec.compute_mean_reprojection_error())
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = refine_focal
+    options.refine_principal_point = False
+    options.refine_extra_params = refine_extra_params
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = num_threads
+    options.ceres.solver_options.max_num_iterations = max_num_iterations
+    config = pycolmap.BundleAdjustmentConfig()
+    config.add_image(image_id1)
+    config.add_image(image_id2)
+    # Camera 1 is the world frame: keep it, and fix the scale with one coordinate of camera 2.
+    config.set_constant_rig_from_world_pose(objs[0][3].frame_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    if not summary.is_solution_usable():
+        raise MappingError(f"two-view bundle adjustment failed for {name1} / {name2}: {summary.brief_report()}")
+    rec.update_point_3d_errors()
+    logger.info(
+        "two-view BA: focal %s -> %s, mean reprojection error %.3f px",
+        (round(float(focal1), 2), round(float(focal2), 2)),
+        tuple(round(rec.cameras[o[1].camera_id].mean_focal_length(), 2) for o in objs),
+        rec.compute_mean_reprojection_error(),
+    )
+    return rec
+
+
+def write_reconstruction(rec: pycolmap.Reconstruction, path: str | os.PathLike[str]) -> Path:
+    """Write ``rec`` in COLMAP's binary format to the directory ``path`` (created); return it."""
+    p = Path(path)
+    p.mkdir(parents=True, exist_ok=True)
+    rec.write(str(p))
+    return p
+
+
+def _seed_everything(seed: int | None) -> int:
+    s = -1 if seed is None else int(seed)
+    if s >= 0:
+        pycolmap.set_random_seed(s)
+    return s
+
+
+def incremental_options(
+    *,
+    num_threads: int = 1,
+    seed: int | None = 0,
+    abs_pose_min_num_inliers: int = 30,
+    min_model_size: int = 10,
+    min_num_matches: int = 15,
+    refine_focal_length: bool = True,
+    refine_extra_params: bool = True,
+    constant_camera_ids: Iterable[int] = (),
+    multiple_models: bool = True,
+    init_min_tri_angle: float | None = None,
+    init_max_forward_motion: float | None = None,
+    init_min_num_inliers: int | None = None,
+    image_names: Iterable[str] = (),
+) -> pycolmap.IncrementalPipelineOptions:
+    """``IncrementalPipelineOptions`` with the knobs that decide forward-motion sets like ``lund``.
+
+    COLMAP defaults are kept unless given: ``abs_pose_min_num_inliers`` 30 (lund needed 15),
+    ``min_model_size`` 10 (lund needed 3). ``refine_focal_length=False`` keeps every focal fixed
+    in bundle adjustment AND in absolute-pose estimation (no P4Pf); ``constant_camera_ids``
+    keeps only those cameras' intrinsics fixed. ``init_*`` relax COLMAP's own initial-pair rules
+    (only relevant when it has to find a new seed pair, e.g. for a second model).
+    """
+    o = pycolmap.IncrementalPipelineOptions()
+    o.num_threads = num_threads
+    o.mapper.num_threads = num_threads
+    s = _seed_everything(seed)
+    o.random_seed = s
+    o.mapper.random_seed = s
+    o.triangulation.random_seed = s
+    o.min_model_size = min_model_size
+    o.min_num_matches = min_num_matches
+    o.multiple_models = multiple_models
+    o.mapper.abs_pose_min_num_inliers = abs_pose_min_num_inliers
+    o.ba_refine_focal_length = refine_focal_length
+    o.mapper.abs_pose_refine_focal_length = refine_focal_length
+    o.ba_refine_extra_params = refine_extra_params
+    o.mapper.abs_pose_refine_extra_params = refine_extra_params
+    o.ba_refine_principal_point = False
+    o.constant_cameras = set(int(c) for c in constant_camera_ids)
+    if init_min_tri_angle is not None:
+        o.mapper.init_min_tri_angle = init_min_tri_angle
+    if init_max_forward_motion is not None:
+        o.mapper.init_max_forward_motion = init_max_forward_motion
+    if init_min_num_inliers is not None:
+        o.mapper.init_min_num_inliers = init_min_num_inliers
+    o.image_names = list(image_names)
+    return o
+
+
+def continue_incremental(
+    db_path: str | os.PathLike[str],
+    image_path: str | os.PathLike[str],
+    init_dir: str | os.PathLike[str],
+    output_dir: str | os.PathLike[str],
+    *,
+    options: pycolmap.IncrementalPipelineOptions | None = None,
+    on_image_registered: Callable[[], None] | None = None,
+    overwrite: bool = False,
+    **option_kwargs: object,
+) -> dict[int, pycolmap.Reconstruction]:
+    """Continue COLMAP's incremental mapper from the model in ``init_dir``; models go to ``output_dir/<i>``.
+
+    ``options`` is a ready ``IncrementalPipelineOptions``; otherwise ``option_kwargs`` go to
+    :func:`incremental_options` (``abs_pose_min_num_inliers``, ``min_model_size``,
+    ``refine_focal_length``, ``constant_camera_ids``, ``num_threads``, ``seed``, ...).
+    ``on_image_registered()`` is called (no arguments, on COLMAP's thread) after each newly
+    registered image, e.g. to advance a tqdm bar. Model 0 is the one grown from ``init_dir``;
+    with ``multiple_models`` COLMAP may add further models from seeds it picks itself.
+    ``output_dir`` must not contain models already unless ``overwrite``. Returns {} if COLMAP
+    produced nothing.
+    """
+    check_database(db_path)
+    init = Path(init_dir)
+    if not (init / "images.bin").exists() and not (init / "images.txt").exists():
+        raise MappingError(f"no COLMAP model in {init} (write the two-view model there first)")
+    out = Path(output_dir)
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise MappingError(f"output directory {out} is not empty (choose another or pass overwrite=True)")
+        for child in out.iterdir():
+            if child.is_dir() and child.name.isdigit():
+                shutil.rmtree(child)
+    out.mkdir(parents=True, exist_ok=True)
+    if options is None:
+        options = incremental_options(**option_kwargs)  # type: ignore[arg-type]
+    elif option_kwargs:
+        raise TypeError("pass either options= or option keywords, not both")
+    else:
+        _seed_everything(options.random_seed)
+    # Continuing from input_path, COLMAP writes only model 0, straight into its output path
+    # (no sub-folders); the other models are written here.
+    models = pycolmap.incremental_mapping(
+        str(db_path),
+        str(image_path),
+        str(out / "0"),
+        options,
+        input_path=str(init),
+        next_image_callback=on_image_registered,
+    )
+    for idx, rec in models.items():
+        if idx != 0:
+            write_reconstruction(rec, out / str(idx))
+        logger.info("incremental model %d: %d/%d images registered, %d points",
+                    idx, rec.num_reg_images(), rec.num_images(), rec.num_points3D())
+    return dict(models)
+
+
+def global_mapping(
+    db_path: str | os.PathLike[str],
+    image_path: str | os.PathLike[str],
+    output_dir: str | os.PathLike[str],
+    *,
+    num_threads: int = 1,
+    seed: int | None = 0,
+    refine_focal_length: bool = True,
+    min_model_size: int = 3,
+    min_num_matches: int = 15,
+    image_names: Iterable[str] = (),
+    options: pycolmap.GlobalPipelineOptions | None = None,
+) -> dict[int, pycolmap.Reconstruction]:
+    """COLMAP 4.2.1's global mapper (GLOMAP) from the intrinsics currently in the database.
+
+    Write the focal lengths first (:func:`colmap_hartley.database.write_focal_lengths`, with
+    ``set_prior=True`` so that the global mapper treats them as priors; it does not estimate
+    focal lengths itself). ``refine_focal_length=False`` keeps them fixed in its bundle
+    adjustment. Models go to ``output_dir/<i>``; returns {} when it failed.
+    """
+    check_database(db_path)
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if options is None:
+        options = pycolmap.GlobalPipelineOptions()
+        options.num_threads = num_threads
+        options.mapper.num_threads = num_threads
+        s = _seed_everything(seed)
+        options.random_seed = s
+        options.mapper.random_seed = s
+        options.mapper.rotation_averaging.random_seed = s
+        options.mapper.global_positioning.random_seed = s
+        options.mapper.retriangulation.random_seed = s
+        options.mapper.global_positioning.use_gpu = False
+        options.mapper.bundle_adjustment.ceres.use_gpu = False
+        options.mapper.bundle_adjustment.refine_focal_length = refine_focal_length
+        options.min_model_size = min_model_size
+        options.min_num_matches = min_num_matches
+        options.image_names = list(image_names)
+    else:
+        _seed_everything(options.random_seed)
+    models = pycolmap.global_mapping(str(db_path), str(image_path), str(out), options)
+    for idx, rec in models.items():
+        logger.info("global model %d: %d/%d images registered, %d points",
+                    idx, rec.num_reg_images(), rec.num_images(), rec.num_points3D())
+    return dict(models)

@@ -1,0 +1,206 @@
+"""The reconstruction boundary: two-view model + BA, continuing COLMAP's mappers from it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_hartley import database as dbm
+from colmap_hartley import mapping
+
+
+def make_scene(tmp_path: Path, *, num_images: int = 5, num_points: int = 200, seed: int = 1,
+               tilt_deg: float = 4.0, noise_px: float = 0.0,
+               focal: float | None = None) -> tuple[Path, pycolmap.Reconstruction]:
+    """A synthetic database whose keypoints are exact projections of a known scene.
+
+    ``synthesize_dataset`` puts every camera on a sphere looking exactly at the origin (the
+    degenerate configuration for focal-from-F), and all with one focal. Here each camera gets
+    its own focal (0.8-1.3 x 1280 px, or ``focal`` for all) and is rotated by ``tilt_deg`` about its centre, and the
+    database keypoints of triangulated points are re-projected (keypoint indices, matches and
+    two-view geometries stay valid). The database cameras keep the 1280 px guess.
+    Returns (database path, ground-truth reconstruction with the database's ids).
+    """
+    pycolmap.set_random_seed(seed)
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=num_images, num_cameras_per_rig=1, num_frames_per_rig=1, num_points3D=num_points,
+        camera_model_id=pycolmap.CameraModelId.SIMPLE_RADIAL, camera_params=[1280.0, 512.0, 384.0, 0.0],
+    )
+    db_path = tmp_path / "scene.db"
+    rng = np.random.default_rng(seed)
+    with pycolmap.Database.open(str(db_path)) as db:
+        truth = pycolmap.synthesize_dataset(options, db)
+        for cam_id in sorted(truth.cameras):
+            truth.cameras[cam_id].focal_length = focal or 1280.0 * rng.uniform(0.8, 1.3)
+        for frame_id in sorted(truth.frames):
+            frame = truth.frames[frame_id]
+            axis = rng.normal(size=3)
+            axis *= np.deg2rad(tilt_deg) / np.linalg.norm(axis)
+            frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(axis), np.zeros(3)) * frame.rig_from_world
+        for image_id in sorted(truth.images):
+            image = truth.images[image_id]
+            camera = truth.cameras[image.camera_id]
+            kp = db.read_keypoints(image_id)
+            for j, p2 in enumerate(image.points2D):
+                if p2.has_point3D():
+                    xy = camera.img_from_cam(image.cam_from_world() * truth.points3D[p2.point3D_id].xyz)
+                    xy = xy + rng.normal(scale=noise_px, size=2) if noise_px else xy
+                    kp[j, :2] = xy
+                    p2.xy = xy
+            db.update_keypoints(image_id, kp)
+    (tmp_path / "images").mkdir()
+    return db_path, truth
+
+
+def two_view_input(truth: pycolmap.Reconstruction, name1: str, name2: str):
+    """Exact (R, t, points3D in the camera-1 frame, idx1, idx2) of a pair from the ground truth."""
+    im1, im2 = truth.find_image_with_name(name1), truth.find_image_with_name(name2)
+    cam1_from_world = im1.cam_from_world()
+    cam2_from_cam1 = im2.cam_from_world() * cam1_from_world.inverse()
+    pts, idx1, idx2 = [], [], []
+    for pid in sorted(truth.points3D):
+        point = truth.points3D[pid]
+        obs = {el.image_id: el.point2D_idx for el in point.track.elements}
+        if im1.image_id in obs and im2.image_id in obs:
+            pts.append(cam1_from_world * point.xyz)
+            idx1.append(obs[im1.image_id])
+            idx2.append(obs[im2.image_id])
+    return (cam2_from_cam1.rotation.matrix(), cam2_from_cam1.translation,
+            np.array(pts), np.array(idx1), np.array(idx2))
+
+
+@pytest.fixture
+def scene(tmp_path: Path):
+    db_path, truth = make_scene(tmp_path)
+    names = sorted(im.name for im in truth.images.values())
+    return db_path, truth, names
+
+
+def true_focal(truth: pycolmap.Reconstruction, name: str) -> float:
+    return truth.cameras[truth.find_image_with_name(name).camera_id].focal_length
+
+
+def test_two_view_ba_recovers_perturbed_focals(scene) -> None:
+    db_path, truth, names = scene
+    n1, n2 = names[0], names[1]
+    R, t, pts, idx1, idx2 = two_view_input(truth, n1, n2)
+    f1, f2 = true_focal(truth, n1), true_focal(truth, n2)
+    rec = mapping.build_two_view_reconstruction(db_path, n1, n2, 1.05 * f1, 0.95 * f2, R, t, pts, idx1, idx2)
+
+    recs = dbm.read_images(db_path)
+    im1, im2 = rec.find_image_with_name(n1), rec.find_image_with_name(n2)
+    # Database ids, so that COLMAP can continue from this model.
+    assert (im1.image_id, im1.camera_id) == (recs[n1].image_id, recs[n1].camera_id)
+    assert (im2.image_id, im2.camera_id) == (recs[n2].image_id, recs[n2].camera_id)
+    assert im1.num_points2D() == len(dbm.read_keypoints(db_path, [n1])[n1])
+    assert rec.num_reg_images() == 2 and rec.num_points3D() == len(pts)
+    # Camera 1 stays the world frame.
+    np.testing.assert_allclose(im1.cam_from_world().matrix(), np.eye(3, 4), atol=1e-12)
+    # Focal lengths back to within 0.5 % of the truth, principal points untouched.
+    assert rec.cameras[im1.camera_id].focal_length == pytest.approx(f1, rel=5e-3)
+    assert rec.cameras[im2.camera_id].focal_length == pytest.approx(f2, rel=5e-3)
+    for im, name in ((im1, n1), (im2, n2)):
+        cam = rec.cameras[im.camera_id]
+        assert (cam.principal_point_x, cam.principal_point_y) == dbm.principal_point(recs[name])
+    assert rec.compute_mean_reprojection_error() < 1e-3
+    # The relative pose stays the true one (scale fixed by camera 2's translation).
+    cam2_from_cam1 = im2.cam_from_world() * im1.cam_from_world().inverse()
+    np.testing.assert_allclose(cam2_from_cam1.rotation.matrix(), R, atol=1e-4)
+    np.testing.assert_allclose(cam2_from_cam1.translation, t, rtol=1e-3, atol=1e-3)
+
+
+def test_two_view_without_focal_refinement_keeps_focals(scene) -> None:
+    db_path, truth, names = scene
+    n1, n2 = names[1], names[3]
+    R, t, pts, idx1, idx2 = two_view_input(truth, n1, n2)
+    f1, f2 = 1.05 * true_focal(truth, n1), 0.95 * true_focal(truth, n2)
+    rec = mapping.build_two_view_reconstruction(db_path, n1, n2, f1, f2, R, t, pts, idx1, idx2,
+                                                refine_focal=False)
+    assert rec.cameras[rec.find_image_with_name(n1).camera_id].focal_length == f1
+    assert rec.cameras[rec.find_image_with_name(n2).camera_id].focal_length == f2
+
+
+def test_two_view_rejects_bad_input(scene) -> None:
+    db_path, truth, names = scene
+    R, t, pts, idx1, idx2 = two_view_input(truth, names[0], names[1])
+    with pytest.raises(ValueError, match="rotation"):
+        mapping.build_two_view_reconstruction(db_path, names[0], names[1], 1e3, 1e3, 2 * R, t, pts, idx1, idx2)
+    with pytest.raises(ValueError, match="out of range"):
+        mapping.build_two_view_reconstruction(db_path, names[0], names[1], 1e3, 1e3, R, t, pts, idx1 + 10_000, idx2)
+    with pytest.raises(dbm.DatabaseError):
+        mapping.build_two_view_reconstruction(db_path, names[0], "missing.png", 1e3, 1e3, R, t, pts, idx1, idx2)
+
+
+def test_continue_incremental_registers_all_images(scene, tmp_path: Path) -> None:
+    db_path, truth, names = scene
+    n1, n2 = names[0], names[1]
+    R, t, pts, idx1, idx2 = two_view_input(truth, n1, n2)
+    rec = mapping.build_two_view_reconstruction(db_path, n1, n2, true_focal(truth, n1), true_focal(truth, n2),
+                                                R, t, pts, idx1, idx2)
+    init = mapping.write_reconstruction(rec, tmp_path / "init")
+    registered: list[int] = []
+    models = mapping.continue_incremental(
+        db_path, tmp_path / "images", init, tmp_path / "sparse",
+        on_image_registered=lambda: registered.append(1),
+        min_model_size=3, abs_pose_min_num_inliers=15, num_threads=1, seed=0,
+    )
+    assert set(models) == {0}
+    model = models[0]
+    assert model.num_reg_images() == len(names)
+    assert len(registered) == len(names) - 2
+    assert (tmp_path / "sparse" / "0" / "images.bin").exists()
+    reread = pycolmap.Reconstruction(str(tmp_path / "sparse" / "0"))
+    assert reread.num_reg_images() == len(names)
+    for image in model.images.values():
+        assert model.cameras[image.camera_id].focal_length == pytest.approx(
+            truth.cameras[image.camera_id].focal_length, rel=1e-3)
+    with pytest.raises(mapping.MappingError, match="not empty"):
+        mapping.continue_incremental(db_path, tmp_path / "images", init, tmp_path / "sparse")
+
+
+def test_global_mapping_from_database_focals(scene, tmp_path: Path) -> None:
+    db_path, truth, names = scene
+    focals = {cam_id: cam.focal_length for cam_id, cam in truth.cameras.items()}
+    dbm.write_focal_lengths(db_path, focals, set_prior=True)
+    models = mapping.global_mapping(db_path, tmp_path / "images", tmp_path / "global", num_threads=1, seed=0)
+    assert models
+    best = max(models.values(), key=lambda r: r.num_reg_images())
+    assert best.num_reg_images() == len(names)
+    assert (tmp_path / "global" / "0" / "images.bin").exists()
+    for image in best.images.values():
+        assert best.cameras[image.camera_id].focal_length == pytest.approx(focals[image.camera_id], rel=1e-2)
+
+
+def test_shared_camera_then_incremental_mapping(tmp_path: Path) -> None:
+    # One physical camera (one true focal), extracted with one database camera per image.
+    db_path, truth = make_scene(tmp_path, seed=3, focal=1500.0)
+    names = sorted(im.name for im in truth.images.values())
+    before = dbm.read_images(db_path)
+    cam_id = dbm.share_camera(db_path, names, focal=1400.0)
+    assert cam_id == before[names[0]].camera_id
+    after = dbm.read_images(db_path)
+    assert {r.camera_id for r in after.values()} == {cam_id}
+    assert dbm.focal_length(after[names[0]]) == 1400.0
+    with pycolmap.Database.open(str(db_path)) as db:  # pycolmap still reads a consistent database
+        assert db.num_cameras() == 1 and db.num_rigs() == 1 and db.num_frames() == len(names)
+        assert all(f.rig_id == db.read_all_rigs()[0].rig_id for f in db.read_all_frames())
+    R, t, pts, idx1, idx2 = two_view_input(truth, names[0], names[1])
+    rec = mapping.build_two_view_reconstruction(db_path, names[0], names[1], 1400.0, 1400.0, R, t, pts, idx1, idx2)
+    assert rec.num_cameras() == 1
+    assert rec.cameras[cam_id].focal_length == pytest.approx(1500.0, rel=5e-3)
+    init = mapping.write_reconstruction(rec, tmp_path / "init")
+    models = mapping.continue_incremental(db_path, tmp_path / "images", init, tmp_path / "sparse",
+                                          min_model_size=3, num_threads=1, seed=0)
+    assert models[0].num_reg_images() == len(names) and models[0].num_cameras() == 1
+    assert models[0].cameras[cam_id].focal_length == pytest.approx(1500.0, rel=1e-3)
+
+
+def test_share_camera_rolls_back_on_unknown_name(scene) -> None:
+    db_path, truth, names = scene
+    before = dbm.read_images(db_path)
+    with pytest.raises(dbm.DatabaseError):
+        dbm.share_camera(db_path, [*names, "zzz_missing.png"])
+    assert dbm.read_images(db_path) == before
