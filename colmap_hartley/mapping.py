@@ -368,3 +368,25 @@ def global_mapping(
         logger.info("global model %d: %d/%d images registered, %d points",
                     idx, rec.num_reg_images(), rec.num_images(), rec.num_points3D())
     return dict(models)
+
+
+def model_summary(rec: pycolmap.Reconstruction) -> dict:
+    """What the report needs of a model: counts, reprojection error, per registered image its focal
+    length (pixels; mean of fx, fy) and camera id, keyed by image name."""
+    images = {}
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        cam = rec.cameras[image.camera_id]
+        images[image.name] = {"focal": float(np.mean([cam.params[i] for i in cam.focal_length_idxs()])),
+                              "camera_id": int(image.camera_id)}
+    return {
+        "num_reg_images": int(rec.num_reg_images()),
+        "num_points3D": int(rec.num_points3D()),
+        "mean_reprojection_error": float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else None,
+        "images": images,
+    }
+
+
+def read_model(path: str | os.PathLike[str]) -> pycolmap.Reconstruction:
+    return pycolmap.Reconstruction(str(path))

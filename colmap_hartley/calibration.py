@@ -1,0 +1,375 @@
+"""One focal length per image, or per shared camera, from the Hartley estimates of many pairs.
+
+Pure numpy (no pycolmap). The stages, each a function:
+
+1. `solve_pairs`: Hartley's focal lengths of every pair's robust F, with a bootstrap over the pair's
+   inliers that measures how well the pair determines them: a 2 x 2 covariance of (log f1, log f2).
+   The two errors are strongly correlated (a pair fixes their ratio better than their scale), which
+   is why a pair is one 2-D measurement, not two independent ones.
+2. `fit_focals`: the joint refinement: generalised least squares over all usable pairs' measurements,
+   one log-focal per camera group, Cauchy-reweighted (IRLS) so that a wrong pair cannot drag the
+   rest. It is linear in log f, so it is solved exactly, with its covariance.
+3. `group_cameras`: images of one size are taken as one camera when a shared focal explains the
+   pairs as well as separate ones do (a chi-square test), or as the user asks.
+
+Focal lengths are in pixels; principal points are known (COLMAP's convention, pixel centre at 0.5).
+The Mendonca-Cipolla cost (equal singular values of K2^T F K1) was tried for step 2 and dropped: with a
+shared focal it biased fountain_p11 by 2 % where this fit is within 0.2 %.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from colmap_hartley import hartley
+
+logger = logging.getLogger(__name__)
+
+ShareMode = Literal["auto", "always", "never"]
+
+
+@dataclass(kw_only=True)
+class CalibrationOptions:
+    """How pairs are judged and combined. Defaults were chosen on the fountain, lund and synthetic sets."""
+
+    # Bootstrap resamples of each pair's inliers: enough for a spread, cheap with the batch solver.
+    bootstrap_samples: int = 32
+    # A pair's focal lengths are used only when this fraction of its resamples also gives real ones...
+    min_ok_fraction: float = 0.8
+    # ... and their spread (std of log f, ~ relative error) is below this.
+    max_pair_sigma: float = 0.10
+    # Below this conditioning a pair is reported ill-conditioned whatever its bootstrap says: the axes
+    # (nearly) meet and a tight-looking estimate is still not to be trusted.
+    min_conditioning: float = 0.01
+    # Pairs with fewer inliers give no estimate.
+    min_inliers: int = 30
+    # Sharing one focal among images of one size: "auto" when the pairs allow it.
+    share: ShareMode = "auto"
+    # "auto" shares when the chi-square increase per merged image of the shared fit over the
+    # separate one is below this (about 1 when they are one camera).
+    share_max_chi2: float = 4.0
+    # ... or when the separate estimates agree this closely (std of log f): the bootstraps miss
+    # some errors (principal point, distortion), so a tight chi-square alone would split one camera.
+    share_max_spread: float = 0.02
+    # Smallest relative spread a pair's focal lengths get: the bootstrap cannot see every error
+    # (principal point, distortion), so no pair is trusted beyond 0.3 %.
+    min_pair_sigma: float = 0.003
+    # Focal lengths outside [min, max] x the larger image side are implausible for any camera.
+    focal_bounds: tuple[float, float] = (0.1, 20.0)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.share not in ("auto", "always", "never"):
+            raise ValueError(f"Unknown share mode: {self.share!r}; expected auto, always or never")
+        if self.bootstrap_samples < 0:
+            raise ValueError("bootstrap_samples must be >= 0")
+
+
+@dataclass(frozen=True)
+class PairInput:
+    """A verified pair: its robust F (x2^T F x1 = 0, pixels) and inlier correspondences [n, 2]."""
+
+    name1: str
+    name2: str
+    F: np.ndarray
+    x1: np.ndarray
+    x2: np.ndarray
+
+
+@dataclass(frozen=True)
+class ImageInput:
+    """An image's size, principal point, and a focal length the user fixed (prior), if any."""
+
+    name: str
+    width: int
+    height: int
+    pp: tuple[float, float]
+    camera_key: object = None  # images with the same key already share a camera in the database
+    prior_focal: float | None = None
+
+
+@dataclass
+class PairEstimate:
+    name1: str
+    name2: str
+    num_inliers: int
+    f1: float
+    f2: float
+    status: str  # "ok" or why the pair gives no focal lengths
+    conditioning: float
+    sigma1: float  # bootstrap spread of log f1 (~ relative error); inf when unknown
+    sigma2: float
+    ok_fraction: float  # fraction of bootstrap resamples with real focal lengths
+    rho: float = 0.0  # bootstrap correlation of log f1 and log f2
+
+    @property
+    def usable(self) -> bool:
+        return self.status == "ok"
+
+
+@dataclass
+class ImageFocal:
+    name: str
+    focal: float | None  # pixels; None when it cannot be identified
+    sigma: float  # relative (std of log f); inf when unknown
+    status: str  # "ok", "prior", "shared", or why not
+    num_pairs: int  # usable pairs behind the estimate
+    group: int = -1  # camera group index in Calibration.groups
+
+
+@dataclass
+class Calibration:
+    images: dict[str, ImageFocal]
+    pairs: list[PairEstimate]
+    groups: list[list[str]]  # images that share one focal length
+    sharing: list[str] = field(default_factory=list)  # sentences for the report
+
+
+# ------------------------------------------------------------------------------------------ pairs
+
+
+def _bootstrap_fundamentals(x1: np.ndarray, x2: np.ndarray, samples: int, rng) -> np.ndarray:
+    """Linear 8-point F (normalised, rank 2) of `samples` resamples with replacement: [B, 3, 3]."""
+    n = len(x1)
+
+    def normaliser(x):
+        c = x.mean(0)
+        k = np.sqrt(2.0) / max(np.mean(np.linalg.norm(x - c, axis=1)), 1e-12)
+        return np.array([[k, 0, -k * c[0]], [0, k, -k * c[1]], [0, 0, 1.0]])
+
+    T1, T2 = normaliser(x1), normaliser(x2)
+    y1 = x1 @ T1[:2, :2].T + T1[:2, 2]
+    y2 = x2 @ T2[:2, :2].T + T2[:2, 2]
+    a = np.column_stack([y2[:, [0]] * y1, y2[:, [0]], y2[:, [1]] * y1, y2[:, [1]], y1, np.ones(n)])
+    counts = rng.multinomial(n, np.full(n, 1.0 / n), size=samples).astype(float)  # [B, n]
+    M = np.einsum("bn,ni,nj->bij", counts, a, a)  # weighted normal equations
+    Fn = np.linalg.eigh(M)[1][:, :, 0].reshape(-1, 3, 3)
+    u, d, vt = np.linalg.svd(Fn)
+    d[:, 2] = 0.0
+    Fn = u @ (d[:, :, None] * vt)
+    F = np.einsum("ji,bjk,kl->bil", T2, Fn, T1)  # T2^T Fn T1
+    return F / np.linalg.norm(F, axis=(1, 2), keepdims=True)
+
+
+def _mad_std(v: np.ndarray) -> float:
+    return float(1.4826 * np.median(np.abs(v - np.median(v))))
+
+
+def _log_covariance(f1: np.ndarray, f2: np.ndarray) -> tuple[float, float, float]:
+    """Robust (sigma1, sigma2, rho) of (log f1, log f2): MAD scales, and the correlation from the MAD
+    scales of the sum and difference of the standardised variables."""
+    if len(f1) < 5:
+        return np.inf, np.inf, 0.0
+    l1, l2 = np.log(f1), np.log(f2)
+    s1, s2 = _mad_std(l1), _mad_std(l2)
+    if not (s1 > 0 and s2 > 0):
+        return s1, s2, 0.0
+    z1, z2 = (l1 - np.median(l1)) / s1, (l2 - np.median(l2)) / s2
+    sp, sm = _mad_std(z1 + z2) ** 2, _mad_std(z1 - z2) ** 2
+    rho = (sp - sm) / (sp + sm) if sp + sm > 0 else 0.0
+    return s1, s2, float(np.clip(rho, -0.98, 0.98))
+
+
+def solve_pairs(pairs: list[PairInput], images: dict[str, ImageInput],
+                options: CalibrationOptions | None = None) -> list[PairEstimate]:
+    """Hartley's focal lengths of every pair, their status and bootstrap spread.
+
+    All pairs' F (and all resamples) go through the batch solver in one call.
+    """
+    options = options or CalibrationOptions()
+    rng = np.random.default_rng(options.seed)
+    if not pairs:
+        return []
+    pp1 = np.array([images[p.name1].pp for p in pairs], float)
+    pp2 = np.array([images[p.name2].pp for p in pairs], float)
+    F = np.array([p.F for p in pairs], float)
+    f1, f2, status, cond = hartley.focal_lengths_batch(F, pp1, pp2)
+    # Bootstrap: every pair's resamples, solved in one batch.
+    B = options.bootstrap_samples
+    boot = [_bootstrap_fundamentals(p.x1, p.x2, B, rng) if B and len(p.x1) >= 8 else np.zeros((0, 3, 3))
+            for p in pairs]
+    sizes = [len(b) for b in boot]
+    if sum(sizes):
+        bf1, bf2, bst, _ = hartley.focal_lengths_batch(
+            np.concatenate(boot), np.repeat(pp1, sizes, axis=0), np.repeat(pp2, sizes, axis=0))
+    out: list[PairEstimate] = []
+    lo = 0
+    for i, p in enumerate(pairs):
+        hi = lo + sizes[i]
+        ok_b = bst[lo:hi] == 0 if sizes[i] else np.zeros(0, bool)
+        frac = float(ok_b.mean()) if sizes[i] else 0.0
+        s1, s2, rho = _log_covariance(bf1[lo:hi][ok_b], bf2[lo:hi][ok_b]) if sizes[i] else (np.inf, np.inf, 0.0)
+        lo = hi
+        st = hartley.STATUS_NAMES[int(status[i])]
+        n_in = len(p.x1)
+        max_side1 = max(images[p.name1].width, images[p.name1].height)
+        max_side2 = max(images[p.name2].width, images[p.name2].height)
+        lo_b, hi_b = options.focal_bounds
+        if n_in < options.min_inliers:
+            st = f"too few inliers ({n_in} < {options.min_inliers})"
+        elif st == "ok" and cond[i] < options.min_conditioning:
+            st = f"ill-conditioned: optical axes nearly coplanar (conditioning {cond[i]:.3g})"
+        elif st == "ok" and (frac < options.min_ok_fraction or max(s1, s2) > options.max_pair_sigma):
+            st = (f"ill-conditioned: unstable under resampling (spread {max(s1, s2):.2g}, "
+                  f"{frac:.0%} of resamples real)")
+        elif st == "ok" and not (lo_b * max_side1 <= f1[i] <= hi_b * max_side1
+                                 and lo_b * max_side2 <= f2[i] <= hi_b * max_side2):
+            st = "implausible focal length"
+        floor = options.min_pair_sigma
+        out.append(PairEstimate(p.name1, p.name2, n_in, float(f1[i]), float(f2[i]), st, float(cond[i]),
+                                max(s1, floor), max(s2, floor), frac, rho))
+    return out
+
+
+# ------------------------------------------------------------------------------------------- fit
+
+
+@dataclass
+class GroupFit:
+    focal: dict[int, float]  # group -> focal (pixels), for the groups the pairs identify
+    sigma: dict[int, float]  # group -> std of log f
+    chi2: float  # robust chi-square of the fit
+    dof: int
+    weights: np.ndarray  # IRLS weight of each usable pair
+
+
+def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: dict[int, float],
+               iterations: int = 20, cauchy: float = 3.0) -> GroupFit:
+    """Generalised least squares of log f over the usable pairs, one unknown per free group.
+
+    Each usable pair p between groups a and b measures (log f_a, log f_b) = (l1, l2) with the
+    bootstrap covariance S_p; we minimise sum_p w_p r_p^T S_p^-1 r_p, r_p = (theta_a - l1, theta_b - l2),
+    with Cauchy weights w_p on the Mahalanobis distance (IRLS). Groups in `fixed` (user priors,
+    log f known) enter as constants. Groups reached by no usable pair are left out of the result.
+    """
+    use = [e for e in estimates if e.usable]
+    free = sorted({group_of[n] for e in use for n in (e.name1, e.name2)} - set(fixed))
+    index = {g: i for i, g in enumerate(free)}
+    if not use or not free:
+        return GroupFit({}, {}, 0.0, 0, np.zeros(len(use)))
+    P = len(use)
+    ga = np.array([group_of[e.name1] for e in use])
+    gb = np.array([group_of[e.name2] for e in use])
+    meas = np.log(np.array([[e.f1, e.f2] for e in use]))
+    cov = np.array([[[e.sigma1**2, e.rho * e.sigma1 * e.sigma2], [e.rho * e.sigma1 * e.sigma2, e.sigma2**2]]
+                    for e in use])
+    info = np.linalg.inv(cov)  # [P, 2, 2]
+    # theta_full = A theta_free + c: rows of A select the free unknowns, c holds the fixed values.
+    A = np.zeros((P, 2, len(free)))
+    c = np.zeros((P, 2))
+    for k, (a, b) in enumerate(zip(ga, gb)):
+        for j, g in enumerate((a, b)):
+            if g in index:
+                A[k, j, index[g]] = 1.0
+            else:
+                c[k, j] = np.log(fixed[g])
+    w = np.ones(P)
+    theta = np.zeros(len(free))
+    for _ in range(iterations):
+        H = np.einsum("p,pia,pij,pjb->ab", w, A, info, A)
+        g = np.einsum("p,pia,pij,pj->a", w, A, info, meas - c)
+        theta_new = np.linalg.lstsq(H, g, rcond=None)[0]
+        r = np.einsum("pia,a->pi", A, theta_new) + c - meas
+        d2 = np.einsum("pi,pij,pj->p", r, info, r)
+        w = 1.0 / (1.0 + d2 / cauchy**2)
+        converged = np.max(np.abs(theta_new - theta)) < 1e-10
+        theta = theta_new
+        if converged:
+            break
+    H = np.einsum("p,pia,pij,pjb->ab", w, A, info, A)
+    dof = max(2 * P - len(free), 1)
+    chi2 = float(np.sum(w * d2))
+    cov_theta = np.linalg.pinv(H) * max(1.0, chi2 / dof)  # scatter beyond the bootstraps widens it
+    sig = np.sqrt(np.maximum(np.diag(cov_theta), 0.0))
+    return GroupFit({g: float(np.exp(theta[i])) for g, i in index.items()},
+                    {g: float(sig[i]) for g, i in index.items()}, chi2, dof, w)
+
+
+def _initial_groups(images: dict[str, ImageInput]) -> list[list[str]]:
+    """Images that already share a database camera stay together; every other image alone."""
+    by_key: dict[object, list[str]] = {}
+    for name, img in images.items():
+        key = ("db", img.camera_key) if img.camera_key is not None else ("image", name)
+        by_key.setdefault(key, []).append(name)
+    return list(by_key.values())
+
+
+def group_cameras(estimates: list[PairEstimate], images: dict[str, ImageInput],
+                  options: CalibrationOptions | None = None) -> tuple[list[list[str]], list[str]]:
+    """Which images share one focal length, and why (sentences for the report)."""
+    options = options or CalibrationOptions()
+    groups = _initial_groups(images)
+    notes: list[str] = []
+    if options.share == "never":
+        return groups, notes
+    by_size: dict[tuple[int, int], list[int]] = {}
+    for gi, members in enumerate(groups):
+        img = images[members[0]]
+        if img.prior_focal is None:
+            by_size.setdefault((img.width, img.height), []).append(gi)
+    merged: set[int] = set()
+    new_groups: list[list[str]] = []
+    for size, gis in by_size.items():
+        if len(gis) < 2:
+            continue
+        names = [n for gi in gis for n in groups[gi]]
+        label = f"{len(names)} images of {size[0]}x{size[1]}"
+        if options.share == "always":
+            share = True
+            notes.append(f"{label}: one camera (share = always)")
+        else:
+            sep_of = {n: gi for gi, members in enumerate(groups) for n in members}
+            fixed = {sep_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
+            separate = fit_focals(estimates, sep_of, fixed)
+            known = [gi for gi in gis if gi in separate.focal]
+            if len(known) < 2:
+                notes.append(f"{label}: fewer than two identified, kept as separate cameras")
+                continue
+            joint_of = {n: (gis[0] if sep_of[n] in gis else sep_of[n]) for n in sep_of}
+            joint = fit_focals(estimates, joint_of, fixed)
+            per_merge = (joint.chi2 - separate.chi2) / (len(known) - 1)
+            spread = float(np.std(np.log([separate.focal[gi] for gi in known])))
+            share = per_merge <= options.share_max_chi2 or spread <= options.share_max_spread
+            verdict = "share one camera" if share else "are different cameras (or a zoom)"
+            notes.append(f"{label}: {len(known)} identified, focal spread {spread:.1%}, chi-square "
+                         f"increase per merged image {per_merge:.2g}: {verdict}")
+        if share:
+            merged.update(gis)
+            new_groups.append(names)
+    groups = [g for gi, g in enumerate(groups) if gi not in merged] + new_groups
+    return groups, notes
+
+
+# ------------------------------------------------------------------------------------------ entry
+
+
+def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
+              options: CalibrationOptions | None = None) -> Calibration:
+    """Per-image focal lengths from the pairs, with status, uncertainty and camera sharing."""
+    options = options or CalibrationOptions()
+    estimates = solve_pairs(pairs, images, options)
+    groups, notes = group_cameras(estimates, images, options)
+    group_of = {n: g for g, members in enumerate(groups) for n in members}
+    fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
+    fit = fit_focals(estimates, group_of, fixed)
+    usable_pairs = {n: 0 for n in images}
+    for e in estimates:
+        if e.usable:
+            usable_pairs[e.name1] += 1
+            usable_pairs[e.name2] += 1
+    out: dict[str, ImageFocal] = {}
+    for g, members in enumerate(groups):
+        for n in members:
+            k = usable_pairs[n]
+            if images[n].prior_focal is not None:
+                out[n] = ImageFocal(n, float(images[n].prior_focal), 0.0, "prior", k, g)
+            elif g in fit.focal:
+                status = "ok" if k else "shared"  # "shared": known only through its camera group
+                out[n] = ImageFocal(n, fit.focal[g], fit.sigma[g], status, k, g)
+            else:
+                out[n] = ImageFocal(n, None, np.inf, "unidentifiable: no well-conditioned pair", 0, g)
+    return Calibration(out, estimates, groups, notes)
