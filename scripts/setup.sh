@@ -8,8 +8,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 extras="${1:-}"
-# open3d 0.20 needs these to import (libusb, GL, X11) and to render offscreen through Mesa's EGL.
-debs=(libusb-1.0-0 libegl1 libgl1 libx11-6 libegl-mesa0 libgl1-mesa-dri libgomp1)
+# open3d 0.20 needs these to import (libusb, GL, X11) and to render offscreen (Filament on Mesa's
+# software Vulkan; the legacy renderer through Mesa's EGL when Vulkan fails).
+debs=(libusb-1.0-0 libegl1 libgl1 libx11-6 libegl-mesa0 libgl1-mesa-dri libgomp1 libvulkan1 mesa-vulkan-drivers)
 missing=()
 for p in "${debs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if [ "${#missing[@]}" -gt 0 ]; then

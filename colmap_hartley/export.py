@@ -1,0 +1,505 @@
+"""Export a reconstruction: a coloured PLY point cloud and an offscreen PNG of points and cameras.
+
+Rendering runs in a child process (``python -m colmap_hartley.export POINTS.ply CAMERAS.json OUT.png``)
+because open3d's Filament renderer aborts the whole process (SIGABRT) when it finds no usable Vulkan
+driver, instead of raising. The parent tries Filament first (thick lines, round points) and falls back to
+the legacy ``Visualizer(visible=False)``, which uses Mesa's EGL by itself; if both fail the caller gets a
+logged warning and no PNG.
+
+Camera conventions are COLMAP's: ``cam_from_world`` (R, t), pixels with the top-left pixel's centre at
+(0.5, 0.5). World coordinates are the reconstruction's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:  # the rendering child process must not pay for importing pycolmap
+    import pycolmap
+
+logger = logging.getLogger(__name__)
+
+BACKENDS = ("filament", "legacy")
+# Generous: a Filament start on a software Vulkan device takes ~2 s; a hung GL driver must not hang us.
+_RENDER_TIMEOUT_S = 120.0
+_BACKGROUND = (1.0, 1.0, 1.0)
+_FRUSTUM_COLOUR = (0.85, 0.1, 0.1)
+_VERTICAL_FOV_DEG = 45.0
+# The view looks down on the scene from this far above the horizon (a floor plan shows the layout).
+_ELEVATION_DEG = 45.0
+
+
+# --------------------------------------------------------------------------------------------------
+# PLY
+
+
+def _points_and_colours(reconstruction: pycolmap.Reconstruction) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) float64 and their colours (N, 3) uint8 RGB, ordered by point id."""
+    ids = sorted(reconstruction.points3D.keys())
+    xyz = np.array([reconstruction.points3D[i].xyz for i in ids], float).reshape(-1, 3)
+    rgb = np.array([reconstruction.points3D[i].color for i in ids], np.uint8).reshape(-1, 3)
+    return xyz, rgb
+
+
+def _write_points(xyz: np.ndarray, rgb: np.ndarray, path: Path) -> None:
+    """Write points with uint8 colours as a binary PLY through open3d."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, float)))
+    # open3d keeps colours as doubles in [0, 1] and writes them back as uint8 (round(255 c)): exact.
+    pcd.colors = o3d.utility.Vector3dVector(np.asarray(rgb, float) / 255.0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not o3d.io.write_point_cloud(str(path), pcd, write_ascii=False):
+        raise OSError(f"open3d could not write the point cloud to {path}")
+
+
+def write_ply(reconstruction: pycolmap.Reconstruction, path: str | os.PathLike) -> int:
+    """Write the reconstruction's 3D points with their colours as a binary PLY file.
+
+    Args:
+        reconstruction: The model; each point's ``xyz`` and ``color`` (uint8 RGB) are written.
+        path: Output file (parent directories are created).
+
+    Returns:
+        The number of points written.
+
+    Raises:
+        OSError: If open3d cannot write the file.
+    """
+    path = Path(path)
+    xyz, rgb = _points_and_colours(reconstruction)
+    if len(xyz) == 0:
+        # open3d refuses an empty cloud; an empty model is legitimate (e.g. a failed run), so say so.
+        logger.warning("Reconstruction has no 3D points; writing an empty PLY to %s", path)
+        _write_empty_ply(path)
+        return 0
+    _write_points(xyz, rgb, path)
+    logger.info("Wrote %d points to %s", len(xyz), path)
+    return len(xyz)
+
+
+def _write_empty_ply(path: Path) -> None:
+    """A valid PLY header with zero vertices (same properties as open3d writes)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = (
+        "ply\nformat binary_little_endian 1.0\nelement vertex 0\n"
+        "property double x\nproperty double y\nproperty double z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    path.write_bytes(header.encode("ascii"))
+
+
+# --------------------------------------------------------------------------------------------------
+# View and frustum geometry (pure numpy; shared by both rendering back ends)
+
+
+@dataclass(frozen=True)
+class _View:
+    """A virtual camera looking at ``target`` from ``eye``."""
+
+    eye: np.ndarray
+    target: np.ndarray
+    up: np.ndarray
+    vertical_fov_deg: float
+    near: float
+    far: float
+
+
+def _camera_records(reconstruction: pycolmap.Reconstruction) -> list[dict]:
+    """Name, K, cam_from_world and size of every registered image, for the child process."""
+    records = []
+    for image_id in sorted(reconstruction.reg_image_ids()):
+        image = reconstruction.images[image_id]
+        cam = image.camera
+        pose = image.cam_from_world()
+        records.append(
+            {
+                "name": image.name,
+                "width": int(cam.width),
+                "height": int(cam.height),
+                "K": np.asarray(cam.calibration_matrix(), float).tolist(),
+                "R": np.asarray(pose.rotation.matrix(), float).tolist(),
+                "t": np.asarray(pose.translation, float).tolist(),
+            }
+        )
+    return records
+
+
+def _robust_centre_radius(xyz: np.ndarray) -> tuple[np.ndarray, float]:
+    """Component-wise median and the 90th-percentile distance from it (outliers barely move either)."""
+    centre = np.median(xyz, axis=0)
+    radius = float(np.percentile(np.linalg.norm(xyz - centre, axis=1), 90))
+    return centre, radius
+
+
+def _frustum_lines(cameras: list[dict], depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (5 per camera: centre, 4 image corners at ``depth``) and line indices of all frusta."""
+    vertices, lines = [], []
+    for cam in cameras:
+        K, R, t = (np.asarray(cam[k], float) for k in ("K", "R", "t"))
+        w, h = cam["width"], cam["height"]
+        corners_px = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float)
+        corners_cam = depth * corners_px @ np.linalg.inv(K).T
+        corners_cam /= corners_cam[:, 2:3] / depth  # exactly at z = depth
+        centre = -R.T @ t
+        corners_world = (corners_cam - t) @ R  # R^T (x - t), row-wise
+        base = len(vertices)
+        vertices += [centre, *corners_world]
+        lines += [[base, base + k] for k in range(1, 5)]
+        lines += [[base + k, base + 1 + k % 4] for k in range(1, 5)]
+    return np.array(vertices, float).reshape(-1, 3), np.array(lines, int).reshape(-1, 2)
+
+
+def _choose_view(points: np.ndarray, cameras: list[dict], aspect: float) -> tuple[_View, float]:
+    """A viewpoint behind and above the cameras looking at the points' robust centre, framing them.
+
+    Returns the view and the frustum depth to draw (a fraction of the scene's size).
+    """
+    centres = np.array([-np.asarray(c["R"]).T @ np.asarray(c["t"]) for c in cameras]).reshape(-1, 3)
+    axes = np.array([np.asarray(c["R"])[2] for c in cameras]).reshape(-1, 3)  # viewing directions
+    ups = np.array([-np.asarray(c["R"])[1] for c in cameras]).reshape(-1, 3)  # image up, in the world
+
+    if len(points):
+        target, radius = _robust_centre_radius(points)
+    elif len(centres):
+        target, radius = centres.mean(axis=0), 1.0
+    else:
+        target, radius = np.zeros(3), 1.0
+    # Scene size: the robust point cloud and the cameras together.
+    extent = max(radius, float(np.max(np.linalg.norm(centres - target, axis=1), initial=0.0)), 1e-6)
+    frustum_depth = 0.08 * extent
+
+    up = ups.mean(axis=0) if len(ups) else np.array([0.0, 0.0, 1.0])
+    if np.linalg.norm(up) < 1e-6:
+        up = np.array([0.0, 0.0, 1.0])
+    up /= np.linalg.norm(up)
+    # "Behind the cameras": from the points towards the cameras' mean centre; for a ring of cameras that
+    # mean sits at the points, so use the reversed mean viewing direction, and failing that anything.
+    back = centres.mean(axis=0) - target if len(centres) else np.zeros(3)
+    if np.linalg.norm(back) < 0.1 * extent and len(axes):
+        back = -axes.mean(axis=0)
+    back = back - (back @ up) * up  # horizontal part; the elevation is added below
+    if np.linalg.norm(back) < 1e-6:
+        back = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    back /= np.linalg.norm(back)
+    to_eye = np.cos(np.radians(_ELEVATION_DEG)) * back + np.sin(np.radians(_ELEVATION_DEG)) * up
+    forward = -to_eye
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    screen_up = np.cross(right, forward)
+
+    # Frame with the view direction fixed: an eye at target + s_x right + s_y up + D to_eye sees a point
+    # at offset (a, b, c) (right, screen-up, to-eye) iff |a - s_x| <= (D - c) tan_x, and likewise for b.
+    # The smallest D and its shift (s_x, s_y) have a closed form in the extreme values of c +- a / tan_x.
+    tan_y = np.tan(np.radians(_VERTICAL_FOV_DEG) / 2)
+    tan_x = tan_y * aspect
+    margin = 1.08
+    groups = []  # (offsets (N, 3), quantile): points may leave a few out, cameras may not
+    if len(points):
+        groups.append((points - target, 97.5))
+    if len(centres):
+        corners, _ = _frustum_lines(cameras, frustum_depth)
+        groups.append((corners - target, 100.0))
+
+    def extremes(axis: np.ndarray, tan: float) -> tuple[float, float]:
+        plus, minus = -np.inf, -np.inf
+        for q, quantile in groups:
+            c, a = q @ to_eye, margin * (q @ axis)
+            plus = max(plus, float(np.percentile(c + a / tan, quantile)))
+            minus = max(minus, float(np.percentile(c - a / tan, quantile)))
+        return plus, minus
+
+    (ax, bx), (ay, by) = extremes(right, tan_x), extremes(screen_up, tan_y)
+    distance = max((ax + bx) / 2, (ay + by) / 2, 1e-6 * extent)
+    # At that distance the looser direction has room to spare; centre the picture in it (near and far
+    # things move differently on screen as the eye shifts, hence a search rather than a formula).
+    shift = [tan_x * (ax - bx) / 2, tan_y * (ay - by) / 2]
+    for k, axis in enumerate((right, screen_up)):
+        shift[k] = _centring_shift(groups, to_eye, axis, distance, shift[k], extent)
+    target = target + shift[0] * right + shift[1] * screen_up
+    eye = target + distance * to_eye
+    view = _View(
+        eye=eye,
+        target=target,
+        up=screen_up,
+        vertical_fov_deg=_VERTICAL_FOV_DEG,
+        near=distance * 1e-3,
+        far=distance * 10 + 10 * extent,
+    )
+    return view, frustum_depth
+
+
+def _centring_shift(
+    groups: list[tuple[np.ndarray, float]],
+    to_eye: np.ndarray,
+    axis: np.ndarray,
+    distance: float,
+    start: float,
+    extent: float,
+) -> float:
+    """Eye shift along ``axis`` that centres the framed offsets on screen, at a fixed distance."""
+    depth = [(distance - q @ to_eye, q @ axis, quantile) for q, quantile in groups]
+
+    def imbalance(shift: float) -> float:
+        # (highest + lowest) screen coordinate; zero when centred, decreasing in the shift.
+        hi = max(float(np.percentile((a - shift) / d, quantile)) for d, a, quantile in depth)
+        lo = min(float(np.percentile((a - shift) / d, 100 - quantile)) for d, a, quantile in depth)
+        return hi + lo
+
+    lo, hi = start - extent, start + extent
+    if imbalance(lo) < 0 or imbalance(hi) > 0:
+        return start  # no sign change (degenerate framing): keep the closed-form shift
+    for _ in range(50):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if imbalance(mid) > 0 else (lo, mid)
+    return (lo + hi) / 2
+
+
+def _drawable_points(points: np.ndarray, colours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop far outliers (beyond 5x the robust radius): they would only be specks at the border."""
+    if len(points) == 0:
+        return points, colours
+    centre, radius = _robust_centre_radius(points)
+    keep = np.linalg.norm(points - centre, axis=1) <= 5 * max(radius, 1e-9)
+    return points[keep], colours[keep]
+
+
+# --------------------------------------------------------------------------------------------------
+# Back ends (run in the child process)
+
+
+def _render_filament(
+    points: np.ndarray, colours: np.ndarray, cameras: list[dict], width: int, height: int
+) -> np.ndarray:
+    """Render with open3d's OffscreenRenderer (Filament). May abort the process: child only."""
+    import open3d as o3d
+
+    rendering = o3d.visualization.rendering
+    view, frustum_depth = _choose_view(points, cameras, width / height)
+    points, colours = _drawable_points(points, colours)
+    renderer = rendering.OffscreenRenderer(width, height)
+    scene = renderer.scene
+    scene.set_background([*_BACKGROUND, 1.0])
+    # Post-processing (tone mapping) would turn the white background grey.
+    scene.view.set_post_processing(False)
+
+    if len(points):
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        pcd.colors = o3d.utility.Vector3dVector(colours)
+        material = rendering.MaterialRecord()
+        material.shader = "defaultUnlit"
+        material.point_size = max(2.0, 4.0 * width / 1280)
+        scene.add_geometry("points", pcd, material)
+    if cameras:
+        vertices, lines = _frustum_lines(cameras, frustum_depth)
+        line_set = o3d.geometry.LineSet(
+            o3d.utility.Vector3dVector(vertices), o3d.utility.Vector2iVector(lines)
+        )
+        line_set.paint_uniform_color(_FRUSTUM_COLOUR)
+        material = rendering.MaterialRecord()
+        material.shader = "unlitLine"
+        material.line_width = max(1.5, 2.5 * width / 1280)
+        scene.add_geometry("cameras", line_set, material)
+
+    camera = scene.camera
+    camera.set_projection(
+        view.vertical_fov_deg, width / height, view.near, view.far, rendering.Camera.FovType.Vertical
+    )
+    camera.look_at(view.target, view.eye, view.up)
+    return np.asarray(renderer.render_to_image())[:, :, :3].copy()
+
+
+def _render_legacy(
+    points: np.ndarray, colours: np.ndarray, cameras: list[dict], width: int, height: int
+) -> np.ndarray:
+    """Render with the legacy Visualizer in an invisible window (falls back to Mesa EGL by itself)."""
+    import open3d as o3d
+
+    view, frustum_depth = _choose_view(points, cameras, width / height)
+    points, colours = _drawable_points(points, colours)
+    vis = o3d.visualization.Visualizer()
+    if not vis.create_window(width=width, height=height, visible=False):
+        raise RuntimeError("open3d legacy Visualizer could not create a window")
+    try:
+        if len(points):
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+            pcd.colors = o3d.utility.Vector3dVector(colours)
+            vis.add_geometry(pcd)
+        if cameras:
+            vertices, lines = _frustum_lines(cameras, frustum_depth)
+            line_set = o3d.geometry.LineSet(
+                o3d.utility.Vector3dVector(vertices), o3d.utility.Vector2iVector(lines)
+            )
+            line_set.paint_uniform_color(_FRUSTUM_COLOUR)
+            vis.add_geometry(line_set)
+        option = vis.get_render_option()
+        option.background_color = np.array(_BACKGROUND)
+        option.point_size = max(2.0, 4.0 * width / 1280)
+        option.line_width = 2.0  # ignored by core-profile GL drivers; lines are then 1 px
+
+        # The legacy view control accepts a pinhole camera only with the principal point at the centre.
+        focal = (height / 2) / np.tan(np.radians(view.vertical_fov_deg) / 2)
+        params = o3d.camera.PinholeCameraParameters()
+        params.intrinsic = o3d.camera.PinholeCameraIntrinsic(
+            width, height, focal, focal, width / 2 - 0.5, height / 2 - 0.5
+        )
+        z = view.target - view.eye
+        z /= np.linalg.norm(z)
+        x = np.cross(z, view.up)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)  # image y points down
+        R = np.stack([x, y, z])
+        extrinsic = np.eye(4)
+        extrinsic[:3, :3] = R
+        extrinsic[:3, 3] = -R @ view.eye
+        params.extrinsic = extrinsic
+        control = vis.get_view_control()
+        if not control.convert_from_pinhole_camera_parameters(params, allow_arbitrary=True):
+            raise RuntimeError("open3d legacy view control rejected the camera")
+        vis.poll_events()
+        vis.update_renderer()
+        buffer = np.asarray(vis.capture_screen_float_buffer(do_render=True))
+    finally:
+        vis.destroy_window()
+    return (np.clip(buffer, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def _render_files(
+    points_path: Path, cameras_path: Path, png_path: Path, width: int, height: int, backend: str
+) -> None:
+    """Child-process body: read the exported files, render with ``backend``, write the PNG."""
+    import cv2
+    import open3d as o3d
+
+    pcd = o3d.io.read_point_cloud(str(points_path))
+    points = np.asarray(pcd.points, float)
+    colours = np.asarray(pcd.colors, float) if pcd.has_colors() else np.full((len(points), 3), 0.3)
+    cameras = json.loads(Path(cameras_path).read_text())
+    render = {"filament": _render_filament, "legacy": _render_legacy}[backend]
+    image = render(points, colours, cameras, width, height)
+    if image.shape[:2] != (height, width):
+        raise RuntimeError(f"{backend} returned an image of shape {image.shape}, expected {(height, width)}")
+    if not cv2.imwrite(str(png_path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"Could not write {png_path}")
+
+
+# --------------------------------------------------------------------------------------------------
+# Public entry point (parent side)
+
+
+def _is_blank(png_path: Path) -> bool:
+    """True if the PNG is missing, unreadable or a single colour (what a failed GL context gives)."""
+    import cv2
+
+    image = cv2.imread(str(png_path))
+    return image is None or int(image.max()) == int(image.min())
+
+
+def render_png(
+    reconstruction: pycolmap.Reconstruction,
+    path: str | os.PathLike,
+    *,
+    width: int = 1280,
+    height: int = 960,
+    backends: tuple[str, ...] = BACKENDS,
+) -> None:
+    """Render the coloured points and every registered camera's frustum to a PNG, offscreen.
+
+    The view looks from behind and above the cameras at the points' robust centre and frames the points
+    (ignoring the farthest 5 %) and all cameras; frusta are drawn at 8 % of the scene's size. Rendering
+    happens in a child process, trying ``backends`` in order; if all fail, a warning is logged and no PNG
+    is written. This function never raises because of rendering.
+
+    Args:
+        reconstruction: The model to draw.
+        path: Output PNG file (parent directories are created).
+        width, height: Image size in pixels.
+        backends: Rendering back ends to try, from ``("filament", "legacy")``.
+    """
+    unknown = [b for b in backends if b not in BACKENDS]
+    if unknown:
+        raise ValueError(f"Unknown rendering backend(s) {unknown}; choose from {BACKENDS}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    xyz, rgb = _points_and_colours(reconstruction)
+    cameras = _camera_records(reconstruction)
+    if len(xyz) == 0 and not cameras:
+        logger.warning("Nothing to render (no points, no registered images); no PNG written to %s", path)
+        return
+
+    env = dict(os.environ)
+    # The child must import this package even when it is not installed (e.g. run from a checkout).
+    package_root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+    with tempfile.TemporaryDirectory(prefix="colmap_hartley_render_") as tmp:
+        points_path, cameras_path = Path(tmp) / "points.ply", Path(tmp) / "cameras.json"
+        if len(xyz):
+            _write_points(xyz, rgb, points_path)
+        else:
+            _write_empty_ply(points_path)
+        cameras_path.write_text(json.dumps(cameras))
+        tmp_png = Path(tmp) / "render.png"
+        for backend in backends:
+            command = [
+                sys.executable, "-m", "colmap_hartley.export", str(points_path), str(cameras_path),
+                str(tmp_png), "--width", str(width), "--height", str(height), "--backend", backend,
+            ]  # fmt: skip
+            try:
+                result = subprocess.run(
+                    command, capture_output=True, text=True, timeout=_RENDER_TIMEOUT_S, env=env
+                )
+            except subprocess.TimeoutExpired:
+                logger.warning("Rendering with %s timed out after %.0f s", backend, _RENDER_TIMEOUT_S)
+                continue
+            logger.debug("%s renderer output:\n%s%s", backend, result.stdout, result.stderr)
+            if result.returncode != 0:
+                # A negative code is a signal: -6 is the SIGABRT of Filament without a Vulkan driver.
+                lines = result.stderr.strip().splitlines()
+                tail = " | ".join([ln.strip() for ln in lines if "reason" in ln.lower()][-2:] or lines[-3:])
+                logger.warning(
+                    "Rendering with %s failed (exit code %d): %s", backend, result.returncode, tail
+                )
+                continue
+            if _is_blank(tmp_png):
+                logger.warning("Rendering with %s gave a blank image; trying the next back end", backend)
+                continue
+            shutil.move(tmp_png, path)  # also across file systems, unlike os.replace
+            logger.info(
+                "Rendered %d points and %d cameras to %s with %s (%.1f s)",
+                len(xyz), len(cameras), path, backend, time.perf_counter() - t0,
+            )  # fmt: skip
+            return
+    logger.warning("Could not render %s with any of %s; no PNG written", path, list(backends))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Child-process entry point: ``python -m colmap_hartley.export POINTS CAMERAS PNG``."""
+    parser = argparse.ArgumentParser(description="Render a PLY and camera frusta to a PNG (offscreen).")
+    parser.add_argument("points", type=Path, help="PLY point cloud (with colours)")
+    parser.add_argument("cameras", type=Path, help="JSON list of cameras: name, width, height, K, R, t")
+    parser.add_argument("png", type=Path, help="output PNG")
+    parser.add_argument("--width", type=int, default=1280)
+    parser.add_argument("--height", type=int, default=960)
+    parser.add_argument("--backend", choices=BACKENDS, default="filament")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    _render_files(args.points, args.cameras, args.png, args.width, args.height, args.backend)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
