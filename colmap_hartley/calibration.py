@@ -55,6 +55,11 @@ class CalibrationOptions:
     # ... or when the separate estimates agree this closely (std of log f): the bootstraps miss
     # some errors (principal point, distortion), so a tight chi-square alone would split one camera.
     share_max_spread: float = 0.02
+    # When no image of a size class is identified pair by pair, one focal shared by the class is
+    # fitted to all its pairs at once (equal focal lengths are identifiable where two free ones are
+    # not, e.g. a camera moving forward while turning); kept when its spread over a bootstrap of the
+    # pairs is below this.
+    max_shared_sigma: float = 0.10
     # Smallest relative spread a pair's focal lengths get: the bootstrap cannot see every error
     # (principal point, distortion), so no pair is trusted beyond 0.3 %.
     min_pair_sigma: float = 0.003
@@ -344,6 +349,61 @@ def group_cameras(estimates: list[PairEstimate], images: dict[str, ImageInput],
     return groups, notes
 
 
+def _centred(pair: PairInput, images: dict[str, ImageInput]) -> np.ndarray:
+    """F with the origin at both principal points, unit Frobenius norm."""
+    (a, b), (c, d) = images[pair.name1].pp, images[pair.name2].pp
+    G = np.array([[1, 0, 0], [0, 1, 0], [c, d, 1.0]]) @ pair.F @ np.array([[1, 0, a], [0, 1, b], [0, 0, 1.0]])
+    return G / np.linalg.norm(G)
+
+
+def pooled_shared_focal(pairs: list[PairInput], images: dict[str, ImageInput], names: set[str],
+                        options: CalibrationOptions | None = None, grid: int = 240, boot: int = 100):
+    """One focal for all images in `names` (one camera), from all their pairs at once.
+
+    With f1 = f2 = f, E(f) = K^T F K must have two equal singular values; the cost of a pair is
+    ((s1 - s2) / (s1 + s2))^2, robustly summed (Cauchy) over the pairs, minimised over a log grid of
+    f from 0.2 to 5 times the larger image side, then polished by a parabola. The spread is the
+    MAD of the minimisers over a bootstrap of the pairs. Returns (f, sigma, number of pairs) or None
+    when there is no interior minimum.
+    """
+    options = options or CalibrationOptions()
+    use = [p for p in pairs if p.name1 in names and p.name2 in names and len(p.x1) >= options.min_inliers]
+    if len(use) < 2:
+        return None
+    side = max(max(images[n].width, images[n].height) for n in names)
+    logf = np.log(side) + np.linspace(np.log(0.2), np.log(5.0), grid)
+    f = np.exp(logf)
+    G = np.array([_centred(p, images) for p in use])  # [P, 3, 3]
+    D = np.stack([f, f, np.ones_like(f)], 1)  # [grid, 3]
+    E = D[None, :, :, None] * G[:, None] * D[None, :, None, :]  # [P, grid, 3, 3]
+    sv = np.linalg.svd(E, compute_uv=False)
+    cost = ((sv[..., 0] - sv[..., 1]) / (sv[..., 0] + sv[..., 1])) ** 2  # [P, grid]
+    # Each pair's cost is scaled by its own minimum-to-range so that no pair dominates by its noise.
+    robust = np.log1p(cost / 0.01**2)
+    w = np.sqrt(np.array([len(p.x1) for p in use], float))
+
+    def argmin(weights):
+        total = weights @ robust
+        k = int(np.argmin(total))
+        if k == 0 or k == grid - 1:
+            return None
+        y0, y1, y2 = total[k - 1:k + 2]
+        den = y0 - 2 * y1 + y2
+        shift = 0.5 * (y0 - y2) / den if den > 0 else 0.0
+        return logf[k] + shift * (logf[1] - logf[0])
+
+    best = argmin(w)
+    if best is None:
+        return None
+    rng = np.random.default_rng(options.seed)
+    draws = [argmin(w * rng.multinomial(len(use), np.full(len(use), 1 / len(use)))) for _ in range(boot)]
+    draws = np.array([d for d in draws if d is not None])
+    if len(draws) < boot // 2:
+        return None
+    sigma = max(_mad_std(draws), options.min_pair_sigma)
+    return float(np.exp(best)), float(sigma), len(use)
+
+
 # ------------------------------------------------------------------------------------------ entry
 
 
@@ -356,6 +416,32 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
     group_of = {n: g for g, members in enumerate(groups) for n in members}
     fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
     fit = fit_focals(estimates, group_of, fixed)
+    # Size classes none of whose images the pairs identify: one shared focal from all their pairs.
+    pooled: dict[int, tuple[float, float, int]] = {}
+    if options.share != "never":
+        classes: dict[tuple[int, int], set[str]] = {}
+        for n, img in images.items():
+            if img.prior_focal is None:
+                classes.setdefault((img.width, img.height), set()).add(n)
+        for size, names in classes.items():
+            if len(names) < 2 or any(group_of[n] in fit.focal for n in names):
+                continue
+            res = pooled_shared_focal(pairs, images, names, options)
+            label = f"{len(names)} images of {size[0]}x{size[1]}"
+            if res is None or res[1] > options.max_shared_sigma:
+                why = "no minimum" if res is None else f"spread {res[1]:.0%}"
+                notes.append(f"{label}: no pair identifies a focal, and one shared focal is not determined "
+                             f"either ({why})")
+                continue
+            groups = [g for g in groups if not set(g) <= names] + [sorted(names)]
+            group_of = {n: g for g, members in enumerate(groups) for n in members}
+            pooled[group_of[next(iter(names))]] = res
+            notes.append(f"{label}: no pair identifies a focal on its own (two free focal lengths); "
+                         f"assumed one camera, whose focal {res[0]:.0f} px (spread {res[1]:.1%}) was fitted "
+                         f"to {res[2]} pairs at once")
+        fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
+        if pooled:
+            fit = fit_focals(estimates, group_of, fixed)
     usable_pairs = {n: 0 for n in images}
     for e in estimates:
         if e.usable:
@@ -367,6 +453,8 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
             k = usable_pairs[n]
             if images[n].prior_focal is not None:
                 out[n] = ImageFocal(n, float(images[n].prior_focal), 0.0, "prior", k, g)
+            elif g in pooled:
+                out[n] = ImageFocal(n, pooled[g][0], pooled[g][1], "shared: one camera assumed", k, g)
             elif g in fit.focal:
                 status = "ok" if k else "shared"  # "shared": known only through its camera group
                 out[n] = ImageFocal(n, fit.focal[g], fit.sigma[g], status, k, g)

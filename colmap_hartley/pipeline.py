@@ -168,20 +168,35 @@ def _intrinsics(f: float, pp) -> np.ndarray:
     return np.array([[f, 0.0, pp[0]], [0.0, f, pp[1]], [0.0, 0.0, 1.0]])
 
 
+def default_focal(width: int, height: int) -> float:
+    """COLMAP's starting focal length for a camera without EXIF."""
+    return 1.2 * max(width, height)
+
+
+def seed_focal(calib: calibration.Calibration, images_in: dict, name: str) -> float:
+    f = calib.images[name].focal
+    return f if f is not None else default_focal(images_in[name].width, images_in[name].height)
+
+
 def choose_seed(pairs: list[PairData], calib: calibration.Calibration, images_in: dict,
                 options: InitOptions, max_candidates: int = 40) -> tuple[initial_pair.SeedCandidate | None, list]:
+    """The best seed among the pairs whose focal lengths are known; failing that, among all pairs
+    with COLMAP's default guess for the unknown focal lengths."""
     po = options.initial_pair
     known = {n for n, f in calib.images.items() if f.focal is not None}
-    cands = sorted((p for p in pairs if p.name1 in known and p.name2 in known), key=lambda p: -len(p.x1))
     evaluated = []
-    for p in cands[:max_candidates]:
-        K1 = _intrinsics(calib.images[p.name1].focal, images_in[p.name1].pp)
-        K2 = _intrinsics(calib.images[p.name2].focal, images_in[p.name2].pp)
-        evaluated.append(initial_pair.evaluate_pair(
-            p.name1, p.name2, p.F, p.x1, p.x2, p.idx1, p.idx2, K1, K2, min_inliers=po.min_inliers,
-            min_angle_deg=po.min_triangulation_angle, max_homography_ratio=po.max_homography_ratio,
-            max_error=options.fundamental.max_error))
-    return initial_pair.choose(evaluated), evaluated
+    for pool in ([p for p in pairs if p.name1 in known and p.name2 in known], pairs):
+        for p in sorted(pool, key=lambda p: -len(p.x1))[:max_candidates]:
+            K1 = _intrinsics(seed_focal(calib, images_in, p.name1), images_in[p.name1].pp)
+            K2 = _intrinsics(seed_focal(calib, images_in, p.name2), images_in[p.name2].pp)
+            evaluated.append(initial_pair.evaluate_pair(
+                p.name1, p.name2, p.F, p.x1, p.x2, p.idx1, p.idx2, K1, K2, min_inliers=po.min_inliers,
+                min_angle_deg=po.min_triangulation_angle, max_homography_ratio=po.max_homography_ratio,
+                max_error=options.fundamental.max_error))
+        best = initial_pair.choose(evaluated)
+        if best is not None:
+            return best, evaluated
+    return None, evaluated
 
 
 # ------------------------------------------------------------------------------------ entry point
@@ -221,12 +236,11 @@ def init(db_path: str | Path, *, image_path: str | Path | None = None, output: s
         calib = calibration.calibrate(
             [calibration.PairInput(p.name1, p.name2, p.F, p.x1, p.x2) for p in pairs], images_in,
             options.calibration)
-    usable = [e for e in calib.pairs if e.usable]
-    if not usable and not any(f.status == "prior" for f in calib.images.values()):
-        for e in calib.pairs:
-            logger.warning("pair %s / %s: %s", e.name1, e.name2, e.status)
-        raise InitError("every pair is degenerate or ill-conditioned: the focal lengths cannot be "
-                        "recovered from these images (see the pairs above); give a prior focal length")
+    unknown = sorted(n for n, f in calib.images.items() if f.focal is None)
+    if unknown:
+        logger.warning("%d of %d images have no identifiable focal length (their pairs are degenerate or "
+                       "ill-conditioned, see report.json); they keep COLMAP's default guess 1.2 x max(w, h) "
+                       "and its bundle adjustment decides", len(unknown), len(images))
     with timings.stage("seed"):
         seed, evaluated = choose_seed(pairs, calib, images_in, options)
     if seed is None:
@@ -247,7 +261,8 @@ def init(db_path: str | Path, *, image_path: str | Path | None = None, output: s
             (e.conditioning for e in calib.pairs if {e.name1, e.name2} == {seed.name1, seed.name2}),
             default=0.0) >= options.initial_pair.refine_focal_min_conditioning
         rec = mapping.build_two_view_reconstruction(
-            db_path, seed.name1, seed.name2, calib.images[seed.name1].focal, calib.images[seed.name2].focal,
+            db_path, seed.name1, seed.name2, seed_focal(calib, images_in, seed.name1),
+            seed_focal(calib, images_in, seed.name2),
             seed.R, seed.t, seed.points3D, seed.idx1, seed.idx2,
             refine_focal=well_conditioned and len(images) == 2, num_threads=options.num_threads)
         mapping.write_reconstruction(rec, output / "init")
