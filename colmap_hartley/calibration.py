@@ -60,6 +60,9 @@ class CalibrationOptions:
     # not, e.g. a camera moving forward while turning); kept when its spread over a bootstrap of the
     # pairs is below this.
     max_shared_sigma: float = 0.10
+    # ... and when at least this fraction of the pairs, each on its own, has its minimum within 15 %
+    # of the pooled one (forward motion gives every pair a different, flat minimum).
+    min_shared_agreement: float = 0.5
     # Smallest relative spread a pair's focal lengths get: the bootstrap cannot see every error
     # (principal point, distortion), so no pair is trusted beyond 0.3 %.
     min_pair_sigma: float = 0.003
@@ -332,7 +335,7 @@ def group_cameras(estimates: list[PairEstimate], images: dict[str, ImageInput],
             separate = fit_focals(estimates, sep_of, fixed)
             known = [gi for gi in gis if gi in separate.focal]
             if len(known) < 2:
-                notes.append(f"{label}: fewer than two identified, kept as separate cameras")
+                notes.append(f"{label}: fewer than two identified pair by pair")
                 continue
             joint_of = {n: (gis[0] if sep_of[n] in gis else sep_of[n]) for n in sep_of}
             joint = fit_focals(estimates, joint_of, fixed)
@@ -395,6 +398,12 @@ def pooled_shared_focal(pairs: list[PairInput], images: dict[str, ImageInput], n
     best = argmin(w)
     if best is None:
         return None
+    own = logf[np.argmin(robust, axis=1)]
+    agreement = float(np.mean(np.abs(own - best) < np.log(1.15)))
+    if agreement < options.min_shared_agreement:
+        logger.info("pooled shared focal %.0f px: only %.0f%% of %d pairs agree", np.exp(best),
+                    100 * agreement, len(use))
+        return None
     rng = np.random.default_rng(options.seed)
     draws = [argmin(w * rng.multinomial(len(use), np.full(len(use), 1 / len(use)))) for _ in range(boot)]
     draws = np.array([d for d in draws if d is not None])
@@ -417,7 +426,7 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
     fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
     fit = fit_focals(estimates, group_of, fixed)
     # Size classes none of whose images the pairs identify: one shared focal from all their pairs.
-    pooled: dict[int, tuple[float, float, int]] = {}
+    merged: dict[frozenset, tuple[float, float, int] | None] = {}
     if options.share != "never":
         classes: dict[tuple[int, int], set[str]] = {}
         for n, img in images.items():
@@ -429,19 +438,23 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
             res = pooled_shared_focal(pairs, images, names, options)
             label = f"{len(names)} images of {size[0]}x{size[1]}"
             if res is None or res[1] > options.max_shared_sigma:
-                why = "no minimum" if res is None else f"spread {res[1]:.0%}"
-                notes.append(f"{label}: no pair identifies a focal, and one shared focal is not determined "
-                             f"either ({why})")
-                continue
-            groups = [g for g in groups if not set(g) <= names] + [sorted(names)]
-            group_of = {n: g for g, members in enumerate(groups) for n in members}
-            pooled[group_of[next(iter(names))]] = res
-            notes.append(f"{label}: no pair identifies a focal on its own (two free focal lengths); "
-                         f"assumed one camera, whose focal {res[0]:.0f} px (spread {res[1]:.1%}) was fitted "
-                         f"to {res[2]} pairs at once")
+                why = "the pairs disagree" if res is None else f"spread {res[1]:.0%}"
+                notes.append(f"{label}: no pair identifies a focal, nor do all pairs together ({why}); "
+                             "assumed one camera (same size, nothing against it), left to COLMAP's bundle "
+                             "adjustment from its default start")
+                res = None
+            else:
+                notes.append(f"{label}: no pair identifies a focal on its own (two free focal lengths); "
+                             f"assumed one camera, whose focal {res[0]:.0f} px (spread {res[1]:.1%}) was "
+                             f"fitted to {res[2]} pairs at once")
+            merged[frozenset(names)] = res
+    if merged:
+        groups = [g for g in groups if not any(set(g) <= m for m in merged)] + [sorted(m) for m in merged]
+        group_of = {n: g for g, members in enumerate(groups) for n in members}
         fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
-        if pooled:
-            fit = fit_focals(estimates, group_of, fixed)
+        fit = fit_focals(estimates, group_of, fixed)
+    pooled = {group_of[next(iter(m))]: r for m, r in merged.items() if r is not None}
+    unidentified_shared = {group_of[next(iter(m))] for m, r in merged.items() if r is None}
     usable_pairs = {n: 0 for n in images}
     for e in estimates:
         if e.usable:
@@ -458,6 +471,9 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
             elif g in fit.focal:
                 status = "ok" if k else "shared"  # "shared": known only through its camera group
                 out[n] = ImageFocal(n, fit.focal[g], fit.sigma[g], status, k, g)
+            elif g in unidentified_shared:
+                out[n] = ImageFocal(n, None, np.inf, "unidentifiable: degenerate or ill-conditioned pairs; "
+                                    "one camera assumed, focal left to bundle adjustment", 0, g)
             else:
                 out[n] = ImageFocal(n, None, np.inf, "unidentifiable: no well-conditioned pair", 0, g)
     return Calibration(out, estimates, groups, notes)

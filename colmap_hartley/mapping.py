@@ -227,6 +227,7 @@ def incremental_options(
     init_min_tri_angle: float | None = None,
     init_max_forward_motion: float | None = None,
     init_min_num_inliers: int | None = None,
+    min_tri_angle: float | None = None,
     image_names: Iterable[str] = (),
 ) -> pycolmap.IncrementalPipelineOptions:
     """``IncrementalPipelineOptions`` with the knobs that decide forward-motion sets like ``lund``.
@@ -236,6 +237,8 @@ def incremental_options(
     in bundle adjustment AND in absolute-pose estimation (no P4Pf); ``constant_camera_ids``
     keeps only those cameras' intrinsics fixed. ``init_*`` relax COLMAP's own initial-pair rules
     (only relevant when it has to find a new seed pair, e.g. for a second model).
+    ``min_tri_angle`` (degrees; COLMAP 1.5) is the smallest angle at which points are triangulated
+    and kept.
     """
     o = pycolmap.IncrementalPipelineOptions()
     o.num_threads = num_threads
@@ -260,6 +263,10 @@ def incremental_options(
         o.mapper.init_max_forward_motion = init_max_forward_motion
     if init_min_num_inliers is not None:
         o.mapper.init_min_num_inliers = init_min_num_inliers
+    if min_tri_angle is not None:
+        # Triangulating and keeping points seen at small angles: what forward motion offers.
+        o.triangulation.min_angle = min_tri_angle
+        o.mapper.filter_min_tri_angle = min_tri_angle
     o.image_names = list(image_names)
     return o
 

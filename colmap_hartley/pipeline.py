@@ -295,16 +295,33 @@ def run_mapping(db_path: Path, image_path: Path | None, output: Path, init_rec, 
                                       min_model_size=mo.min_model_size)
     if mo.mapper != "incremental":
         raise ValueError(f"Unknown mapper: {mo.mapper!r}")
-    bar = tqdm(total=len(images), initial=2, desc="mapping", unit="image", disable=not progress)
-    try:
-        models = mapping.continue_incremental(
-            db_path, image_dir, output / "init", sparse, on_image_registered=lambda: bar.update(1),
-            overwrite=True, num_threads=options.num_threads, seed=options.seed,
-            abs_pose_min_num_inliers=mo.abs_pose_min_num_inliers, min_model_size=mo.min_model_size,
-            refine_focal_length=mo.refine_focal_length, multiple_models=mo.multiple_models,
-            constant_camera_ids=constant)
-    finally:
-        bar.close()
+    def incremental(tri_angle: float, out: Path) -> dict:
+        bar = tqdm(total=len(images), initial=2, desc="mapping", unit="image", disable=not progress)
+        try:
+            return mapping.continue_incremental(
+                db_path, image_dir, output / "init", out, on_image_registered=lambda: bar.update(1),
+                overwrite=True, num_threads=options.num_threads, seed=options.seed,
+                abs_pose_min_num_inliers=mo.abs_pose_min_num_inliers, min_model_size=mo.min_model_size,
+                refine_focal_length=mo.refine_focal_length, multiple_models=mo.multiple_models,
+                constant_camera_ids=constant, min_tri_angle=tri_angle)
+        finally:
+            bar.close()
+
+    def registered(models: dict) -> int:
+        return max((m.num_reg_images() for m in models.values()), default=0)
+
+    models = incremental(mo.min_tri_angle, sparse)
+    if registered(models) < (1.0 - mo.retry_unregistered) * len(images) and mo.relaxed_tri_angle < mo.min_tri_angle:
+        logger.info("%d of %d images registered: mapping again with points triangulated from %.2g degrees",
+                    registered(models), len(images), mo.relaxed_tri_angle)
+        retry_dir = output / "sparse-retry"
+        retry = incremental(mo.relaxed_tri_angle, retry_dir)
+        if registered(retry) > registered(models):
+            shutil.rmtree(sparse)
+            retry_dir.rename(sparse)
+            models = retry
+        else:
+            shutil.rmtree(retry_dir)
     return models
 
 
