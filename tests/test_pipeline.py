@@ -1,0 +1,156 @@
+"""`colmap-hartley init` end to end: the built-in rendered scene (every run) and the CLI."""
+
+import json
+import shutil
+import sqlite3
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_hartley import cli, database, pipeline
+from colmap_hartley.options import load_options
+
+
+def fast_options(**over):
+    over = {"export": {"render": False}, **over}
+    return load_options(None, over)
+
+
+@pytest.fixture(scope="module")
+def demo_run(demo_scene, tmp_path_factory):
+    root = tmp_path_factory.mktemp("demo_run")
+    db = root / "database.db"
+    report = pipeline.init(db, image_path=demo_scene.image_dir, output=root / "out",
+                           options=load_options(), progress=False)
+    return root, db, report
+
+
+def test_demo_recovers_every_focal_and_registers_every_image(demo_scene, demo_run):
+    root, db, report = demo_run
+    truth = {n: c.focal for n, c in demo_scene.cameras.items()}
+    assert report["registered_images"] == len(truth) == 6
+    for name, im in report["images"].items():
+        assert im["focal_status"] == "ok", (name, im)
+        assert abs(im["focal_init"] / truth[name] - 1) < 0.02, (name, im, truth[name])
+        assert abs(im["focal_final"] / truth[name] - 1) < 0.01, (name, im, truth[name])
+        assert 0 < im["focal_sigma"] < 0.05
+    # Six different focal lengths: the images must not have been merged into one camera.
+    assert not report["camera_groups"]
+    assert report["mean_reprojection_error"] < 1.0
+
+
+def test_demo_outputs_open_in_pycolmap_and_open3d(demo_run):
+    import open3d as o3d
+
+    root, db, report = demo_run
+    rec = pycolmap.Reconstruction(str(root / "out" / "sparse" / "0"))
+    assert rec.num_reg_images() == 6
+    init = pycolmap.Reconstruction(str(root / "out" / "init"))
+    assert init.num_reg_images() == 2
+    cloud = o3d.io.read_point_cloud(str(root / "out" / "points.ply"))
+    assert len(cloud.points) == rec.num_points3D() > 100 and cloud.has_colors()
+    assert (root / "out" / "points.png").stat().st_size > 10_000
+    saved = json.loads((root / "out" / "report.json").read_text())
+    for key in ("images", "pairs", "initial_pair", "timings_s", "registered_images", "options"):
+        assert key in saved
+    pair = saved["pairs"][0]
+    assert {"inliers", "conditioning", "status", "f1", "f2"} <= set(pair)
+
+
+def test_demo_focal_lengths_written_to_the_database(demo_scene, demo_run):
+    root, db, report = demo_run
+    records = database.read_images(db)
+    for name, rec in records.items():
+        assert abs(database.focal_length(rec) / report["images"][name]["focal_init"] - 1) < 1e-6  # report: 3 decimals
+        assert not rec.has_prior_focal_length
+    with sqlite3.connect(db) as conn:
+        assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+
+
+def test_two_images_give_a_model(demo_scene, tmp_path):
+    """COLMAP returns no model for most two-image collections; we return the two-view model."""
+    names = ["view_03.png", "view_04.png"]  # a well-conditioned pair of different focal lengths
+    images = tmp_path / "images"
+    images.mkdir()
+    for n in names:
+        shutil.copy(demo_scene.image_dir / n, images / n)
+    report = pipeline.init(tmp_path / "db.db", image_path=images, output=tmp_path / "out",
+                           options=fast_options(), progress=False)
+    assert report["registered_images"] == 2
+    rec = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))
+    assert rec.num_reg_images() == 2 and rec.num_points3D() > 100
+    cams = {demo_scene.cameras[n].name: demo_scene.cameras[n] for n in names}
+    for n in names:
+        assert abs(report["images"][n]["focal_init"] / cams[n].focal - 1) < 0.02
+    # Relative rotation against the truth.
+    by_name = {im.name: im for im in rec.images.values()}
+    R1, R2 = (by_name[n].cam_from_world().rotation.matrix() for n in names)
+    T1, T2 = (cams[n].R for n in names)
+    R_est, R_true = R2 @ R1.T, T2 @ T1.T
+    angle = np.degrees(np.arccos(np.clip((np.trace(R_est.T @ R_true) - 1) / 2, -1, 1)))
+    assert angle < 1.0
+
+
+def test_rerun_on_the_same_database_is_idempotent(demo_scene, tmp_path):
+    db, out = tmp_path / "db.db", tmp_path / "out"
+    first = pipeline.init(db, image_path=demo_scene.image_dir, output=out, options=fast_options(),
+                          progress=False)
+    with sqlite3.connect(db) as conn:
+        counts = [conn.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("cameras", "images")]
+    second = pipeline.init(db, image_path=demo_scene.image_dir, output=out, options=fast_options(),
+                           progress=False)
+    with sqlite3.connect(db) as conn:
+        again = [conn.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("cameras", "images")]
+    assert counts == again
+    for name in first["images"]:
+        assert first["images"][name]["focal_init"] == second["images"][name]["focal_init"]
+    assert first["registered_images"] == second["registered_images"]
+
+
+def test_cli_demo_runs_and_prints_a_summary(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["init", "--demo", "--quiet", "--no_render"]) == 0
+    out = capsys.readouterr().out
+    assert "registered 6/6 images" in out and "focal_init" in out
+    assert (tmp_path / "hartley-demo" / "report.json").exists()
+
+
+def test_cli_help_explains_the_options(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["init", "--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    for word in ("--db", "--image_path", "--output", "--config", "--mapper", "hartley-backup"):
+        assert word in text
+
+
+@pytest.mark.parametrize("setup, message", [
+    (lambda p: [], "does not exist; pass --image_path"),
+    (lambda p: (p / "project.db").write_text("not a database"), "not"),
+])
+def test_cli_bad_input_is_one_line_and_exit_1(tmp_path, capsys, setup, message):
+    setup(tmp_path)
+    code = cli.main(["init", "--db", str(tmp_path / "project.db"), "--output", str(tmp_path / "o"), "-q"])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert message in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_cli_rejects_unknown_config_keys(tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[calibration]\nshareing = 'auto'\n")
+    code = cli.main(["init", "--db", str(tmp_path / "x.db"), "--config", str(cfg), "-q"])
+    assert code == 1
+    assert "unknown key 'shareing'" in capsys.readouterr().err
+
+
+def test_output_folder_with_other_content_is_not_overwritten(demo_run, tmp_path):
+    root, db, _ = demo_run
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    with pytest.raises(pipeline.InitError, match="not empty"):
+        pipeline.init(db, output=out, options=fast_options(), progress=False)
+    assert (out / "notes.txt").read_text() == "keep me"
