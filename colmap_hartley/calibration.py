@@ -38,13 +38,22 @@ class CalibrationOptions:
 
     # Bootstrap resamples of each pair's inliers: enough for a spread, cheap with the batch solver.
     bootstrap_samples: int = 32
+    # How far the principal point may be from the image centre (std, a fraction of the larger side).
+    # Each pair's sensitivity to it (by finite differences) is propagated into the reported focal
+    # sigma: near-degenerate pairs turn a small error there into a large one in the focal length
+    # (a pair's sensitivity is about 0.0085 / conditioning per 1 % shift, measured on fountain_p11;
+    # a digital zoom moves the principal point off the centre, and pair 0005/0006 of the zoom set,
+    # tight under resampling, was 13-19 % off). Weighting or gating pairs by it made the fit worse
+    # (fountain_p11: 0.3 % -> 4.7 %), so it only informs the uncertainty.
+    principal_point_sigma: float = 0.01
     # A pair's focal lengths are used only when this fraction of its resamples also gives real ones...
     min_ok_fraction: float = 0.8
     # ... and their spread (std of log f, ~ relative error) is below this.
     max_pair_sigma: float = 0.10
     # Below this conditioning a pair is reported ill-conditioned whatever its bootstrap says: the axes
-    # (nearly) meet and a tight-looking estimate is still not to be trusted.
-    min_conditioning: float = 0.01
+    # (nearly) meet and a tight-looking estimate is still not to be trusted (sacre_coeur: a pair at
+    # 0.019 with 568 inliers and a 1.3 % bootstrap spread was 25 % off what bundle adjustment found).
+    min_conditioning: float = 0.02
     # Pairs with fewer inliers give no estimate.
     min_inliers: int = 30
     # Sharing one focal among images of one size: "auto" when the pairs allow it.
@@ -113,6 +122,9 @@ class PairEstimate:
     sigma2: float
     ok_fraction: float  # fraction of bootstrap resamples with real focal lengths
     rho: float = 0.0  # bootstrap correlation of log f1 and log f2
+    pp_jacobian: np.ndarray | None = None  # [2, 4] d(log f1, log f2) / d(pp1, pp2), per pixel
+    pp_sensitivity: tuple[float, float] = (np.nan, np.nan)  # change of log f1, log f2 for a
+    # principal-point error of principal_point_sigma in both images
 
     @property
     def usable(self) -> bool:
@@ -204,6 +216,7 @@ def solve_pairs(pairs: list[PairInput], images: dict[str, ImageInput],
     if sum(sizes):
         bf1, bf2, bst, _ = hartley.focal_lengths_batch(
             np.concatenate(boot), np.repeat(pp1, sizes, axis=0), np.repeat(pp2, sizes, axis=0))
+    J = _principal_point_jacobian(F, pp1, pp2, f1, f2)
     out: list[PairEstimate] = []
     lo = 0
     for i, p in enumerate(pairs):
@@ -228,9 +241,27 @@ def solve_pairs(pairs: list[PairInput], images: dict[str, ImageInput],
                                  and lo_b * max_side2 <= f2[i] <= hi_b * max_side2):
             st = "implausible focal length"
         floor = options.min_pair_sigma
+        shift = options.principal_point_sigma * np.array([max_side1, max_side1, max_side2, max_side2])
+        sens = tuple(float(v) for v in np.linalg.norm(J[i] * shift, axis=1))
         out.append(PairEstimate(p.name1, p.name2, n_in, float(f1[i]), float(f2[i]), st, float(cond[i]),
-                                max(s1, floor), max(s2, floor), frac, rho))
+                                max(s1, floor), max(s2, floor), frac, rho, J[i], sens))
     return out
+
+
+def _principal_point_jacobian(F, pp1, pp2, f1, f2, step: float = 0.5) -> np.ndarray:
+    """d(log f1, log f2) / d(pp1x, pp1y, pp2x, pp2y) per pair, [P, 2, 4], by central differences of
+    `step` pixels (NaN where a shifted solve fails)."""
+    P = len(F)
+    J = np.full((P, 2, 4), np.nan)
+    for k in range(4):
+        d = np.zeros((P, 4))
+        d[:, k] = step
+        plus = hartley.focal_lengths_batch(F, pp1 + d[:, :2], pp2 + d[:, 2:])
+        minus = hartley.focal_lengths_batch(F, pp1 - d[:, :2], pp2 - d[:, 2:])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            J[:, 0, k] = (np.log(plus[0]) - np.log(minus[0])) / (2 * step)
+            J[:, 1, k] = (np.log(plus[1]) - np.log(minus[1])) / (2 * step)
+    return J
 
 
 # ------------------------------------------------------------------------------------------- fit
@@ -246,13 +277,19 @@ class GroupFit:
 
 
 def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: dict[int, float],
-               iterations: int = 20, cauchy: float = 3.0) -> GroupFit:
+               pp_sigma_px: dict[str, float] | None = None, iterations: int = 20,
+               cauchy: float = 3.0) -> GroupFit:
     """Generalised least squares of log f over the usable pairs, one unknown per free group.
 
     Each usable pair p between groups a and b measures (log f_a, log f_b) = (l1, l2) with the
     bootstrap covariance S_p; we minimise sum_p w_p r_p^T S_p^-1 r_p, r_p = (theta_a - l1, theta_b - l2),
     with Cauchy weights w_p on the Mahalanobis distance (IRLS). Groups in `fixed` (user priors,
     log f known) enter as constants. Groups reached by no usable pair are left out of the result.
+
+    The weights come from the bootstrap (match noise) only. The principal points' uncertainty
+    (`pp_sigma_px`, std in pixels per image) is propagated through the same linear solution,
+    image by image, and added to the reported sigma: an error of one image's principal point moves
+    all of its pairs together, which the fit must not count as independent evidence.
     """
     use = [e for e in estimates if e.usable]
     free = sorted({group_of[n] for e in use for n in (e.name1, e.name2)} - set(fixed))
@@ -291,7 +328,23 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     H = np.einsum("p,pia,pij,pjb->ab", w, A, info, A)
     dof = max(2 * P - len(free), 1)
     chi2 = float(np.sum(w * d2))
-    cov_theta = np.linalg.pinv(H) * max(1.0, chi2 / dof)  # scatter beyond the bootstraps widens it
+    Hinv = np.linalg.pinv(H)
+    cov_theta = Hinv * max(1.0, chi2 / dof)  # scatter beyond the bootstraps widens it
+    if pp_sigma_px:
+        # theta = H^-1 sum_p A_p^T w_p S_p^-1 (meas_p - c_p), linear in each pair's measurement,
+        # whose derivative by the principal point of image `name` is the pair's Jacobian block.
+        # One principal point per camera group: the images of a shared camera move together.
+        gain = np.einsum("ab,p,pjb,pjk->pak", Hinv, w, A, info)  # [P, free, 2]
+        deriv: dict[int, np.ndarray] = {}
+        for k, e in enumerate(use):
+            if e.pp_jacobian is None or not np.all(np.isfinite(e.pp_jacobian)):
+                continue
+            for name, cols in ((e.name1, slice(0, 2)), (e.name2, slice(2, 4))):
+                d = gain[k] @ e.pp_jacobian[:, cols] * pp_sigma_px.get(name, 0.0)
+                g = group_of[name]
+                deriv[g] = deriv.get(g, 0.0) + d
+        for d in deriv.values():
+            cov_theta += d @ d.T
     sig = np.sqrt(np.maximum(np.diag(cov_theta), 0.0))
     return GroupFit({g: float(np.exp(theta[i])) for g, i in index.items()},
                     {g: float(sig[i]) for g, i in index.items()}, chi2, dof, w)
@@ -424,7 +477,8 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
     groups, notes = group_cameras(estimates, images, options)
     group_of = {n: g for g, members in enumerate(groups) for n in members}
     fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
-    fit = fit_focals(estimates, group_of, fixed)
+    pp_sigma = {n: options.principal_point_sigma * max(im.width, im.height) for n, im in images.items()}
+    fit = fit_focals(estimates, group_of, fixed, pp_sigma)
     # Size classes none of whose images the pairs identify: one shared focal from all their pairs.
     merged: dict[frozenset, tuple[float, float, int] | None] = {}
     if options.share != "never":
@@ -452,7 +506,7 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
         groups = [g for g in groups if not any(set(g) <= m for m in merged)] + [sorted(m) for m in merged]
         group_of = {n: g for g, members in enumerate(groups) for n in members}
         fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
-        fit = fit_focals(estimates, group_of, fixed)
+        fit = fit_focals(estimates, group_of, fixed, pp_sigma)
     pooled = {group_of[next(iter(m))]: r for m, r in merged.items() if r is not None}
     unidentified_shared = {group_of[next(iter(m))] for m, r in merged.items() if r is None}
     usable_pairs = {n: 0 for n in images}
@@ -470,6 +524,8 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
                 out[n] = ImageFocal(n, pooled[g][0], pooled[g][1], "shared: one camera assumed", k, g)
             elif g in fit.focal:
                 status = "ok" if k else "shared"  # "shared": known only through its camera group
+                if fit.sigma[g] > options.max_pair_sigma:
+                    status = f"weak: uncertain by {fit.sigma[g]:.0%} (near-degenerate pairs, principal point)"
                 out[n] = ImageFocal(n, fit.focal[g], fit.sigma[g], status, k, g)
             elif g in unidentified_shared:
                 out[n] = ImageFocal(n, None, np.inf, "unidentifiable: degenerate or ill-conditioned pairs; "

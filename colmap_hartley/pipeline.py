@@ -207,6 +207,7 @@ def _pair_report(e: calibration.PairEstimate, stats: dict) -> dict:
     return {"image1": e.name1, "image2": e.name2, "inliers": e.num_inliers, "status": e.status,
             "conditioning": fin(e.conditioning), "f1": fin(e.f1), "f2": fin(e.f2),
             "sigma1": fin(e.sigma1), "sigma2": fin(e.sigma2), "resample_ok_fraction": round(e.ok_fraction, 3),
+            "pp_sensitivity1": fin(e.pp_sensitivity[0]), "pp_sensitivity2": fin(e.pp_sensitivity[1]),
             "rms_sampson_px": fin(stats.get("rms_sampson_px", np.nan))}
 
 

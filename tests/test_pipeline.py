@@ -34,7 +34,7 @@ def test_demo_recovers_every_focal_and_registers_every_image(demo_scene, demo_ru
         assert im["focal_status"] == "ok", (name, im)
         assert abs(im["focal_init"] / truth[name] - 1) < 0.02, (name, im, truth[name])
         assert abs(im["focal_final"] / truth[name] - 1) < 0.01, (name, im, truth[name])
-        assert 0 < im["focal_sigma"] < 0.05
+        assert 0 < im["focal_sigma"] <= 0.10  # "ok" means the honest uncertainty is within 10 %
     # Six different focal lengths: the images must not have been merged into one camera.
     assert not report["camera_groups"]
     assert report["mean_reprojection_error"] < 1.0

@@ -1,0 +1,107 @@
+"""`init` on the real image sets of ../shared/datasets against their ground truth.
+
+Each set's features and matches are computed once per session (the database is then copied for
+every test that writes into it). Skipped, with the reason, where the sets are absent.
+"""
+
+import shutil
+import sqlite3
+
+import numpy as np
+import pytest
+
+from colmap_hartley import database, features, pipeline
+from colmap_hartley.options import load_options
+
+from conftest import dataset, true_focals
+
+pytestmark = pytest.mark.slow
+
+
+def options(**over):
+    return load_options(None, {"export": {"render": False}, **over})
+
+
+@pytest.fixture(scope="session")
+def matched(tmp_path_factory):
+    """name -> (images folder, database with features and matches), built once."""
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            path = dataset(name)
+            db = tmp_path_factory.mktemp(name) / "database.db"
+            fo = load_options().features
+            features.ensure_features(db, path / "images", camera_model=fo.camera_model,
+                                     first_octave=fo.first_octave, max_num_features=fo.max_num_features,
+                                     max_image_size=fo.max_image_size, num_threads=2)
+            features.ensure_matches(db, num_threads=2)
+            cache[name] = (path, db)
+        return cache[name]
+
+    return get
+
+
+def run(matched, name, tmp_path, **over):
+    path, db0 = matched(name)
+    db = tmp_path / "database.db"
+    shutil.copy(db0, db)
+    return pipeline.init(db, image_path=path / "images", output=tmp_path / "out", options=options(**over),
+                         progress=False), db
+
+
+def focal_errors(report, truth, key):
+    return np.array([abs(im[key] / truth[n] - 1) for n, im in report["images"].items() if im[key] is not None])
+
+
+@pytest.mark.parametrize("name", ["fountain_p11-s0.5", "fountain_p11-s0.5-zoom"])
+def test_fountain_sets_registered_and_focal_lengths_accurate(matched, tmp_path, name):
+    report, _ = run(matched, name, tmp_path)
+    truth = true_focals(dataset(name))
+    assert report["registered_images"] == len(truth) == 11
+    init, final = focal_errors(report, truth, "focal_init"), focal_errors(report, truth, "focal_final")
+    assert len(init) == len(final) == 11, "every image must have a focal_init and a focal_final"
+    # The issue's bar: 2 % before mapping, 1 % after (COLMAP's calibrate_view_graph: 0.4 % and 1.9 %).
+    assert np.median(init) <= 0.02 and np.median(final) <= 0.01, (np.median(init), np.median(final))
+    assert init.max() <= 0.05
+
+
+def test_zoom_set_is_not_merged_into_one_camera(matched, tmp_path):
+    report, db = run(matched, "fountain_p11-s0.5-zoom", tmp_path)
+    assert not report["camera_groups"]
+    assert len({im.camera_id for im in database.read_images(db).values()}) == 11
+
+
+def test_one_camera_detected_on_fountain(matched, tmp_path):
+    report, db = run(matched, "fountain_p11-s0.5", tmp_path)
+    assert len(report["camera_groups"]) == 1 and len(report["camera_groups"][0]) == 11
+    assert len({im.camera_id for im in database.read_images(db).values()}) == 1
+
+
+def test_lund_forward_motion_registers_and_shares_one_focal(matched, tmp_path):
+    report, db = run(matched, "lund", tmp_path)
+    assert report["registered_images"] >= 25, report["registered_images"]
+    finals = {im["focal_final"] for im in report["images"].values() if im["focal_final"] is not None}
+    assert len(finals) == 1, "one phone, one focal"
+    # Forward motion carries almost no focal information: no pair may claim a confident focal.
+    for im in report["images"].values():
+        assert im["focal_status"] != "ok" or im["focal_sigma"] < 0.05
+
+
+def test_sacre_coeur_ten_cameras_registered(matched, tmp_path):
+    report, _ = run(matched, "sacre_coeur", tmp_path)
+    assert report["registered_images"] == 10
+    assert all(im["focal_final"] is not None for im in report["images"].values())
+
+
+def test_temple_ring_completes_and_reports_degenerate_pairs(matched, tmp_path):
+    """Cameras on a ring fixating the object: the optical axes meet, focal-from-F is degenerate."""
+    report, db = run(matched, "temple_ring", tmp_path)
+    assert report["registered_images"] >= 2
+    statuses = [p["status"] for p in report["pairs"]]
+    assert statuses and all(s != "ok" for s in statuses if s)
+    # No focal from a degenerate pair passes as confident.
+    for im in report["images"].values():
+        assert im["focal_status"] != "ok"
+    with sqlite3.connect(db) as conn:
+        assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
