@@ -56,6 +56,9 @@ class CalibrationOptions:
     min_conditioning: float = 0.02
     # Pairs with fewer inliers give no estimate.
     min_inliers: int = 30
+    # A pair whose inliers a homography explains this well is a plane or a pure rotation: F, and so
+    # the focal lengths, are not determined by it.
+    max_homography_ratio: float = 0.9
     # Sharing one focal among images of one size: "auto" when the pairs allow it.
     share: ShareMode = "auto"
     # "auto" shares when the chi-square increase per merged image of the shared fit over the
@@ -95,6 +98,7 @@ class PairInput:
     F: np.ndarray
     x1: np.ndarray
     x2: np.ndarray
+    homography_ratio: float = 0.0  # fraction of the inliers one homography also explains
 
 
 @dataclass(frozen=True)
@@ -232,6 +236,9 @@ def solve_pairs(pairs: list[PairInput], images: dict[str, ImageInput],
         lo_b, hi_b = options.focal_bounds
         if n_in < options.min_inliers:
             st = f"too few inliers ({n_in} < {options.min_inliers})"
+        elif p.homography_ratio > options.max_homography_ratio:
+            st = (f"degenerate: planar scene or pure rotation ({p.homography_ratio:.0%} of the inliers "
+                  "fit one homography)")
         elif st == "ok" and cond[i] < options.min_conditioning:
             st = f"ill-conditioned: optical axes nearly coplanar (conditioning {cond[i]:.3g})"
         elif st == "ok" and (frac < options.min_ok_fraction or max(s1, s2) > options.max_pair_sigma):

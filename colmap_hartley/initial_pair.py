@@ -31,7 +31,7 @@ class SeedCandidate:
     verdict: str  # "ok" or why the pair is not a good seed
 
 
-def _homography_ratio(x1: np.ndarray, x2: np.ndarray, max_error: float) -> float:
+def homography_ratio(x1: np.ndarray, x2: np.ndarray, max_error: float) -> float:
     """Fraction of the pair's F-inliers that one homography also explains."""
     if len(x1) < 8:
         return 1.0
@@ -53,8 +53,10 @@ def _reprojection_errors(K1, K2, R, t, X, x1, x2) -> np.ndarray:
 def evaluate_pair(name1: str, name2: str, F: np.ndarray, x1: np.ndarray, x2: np.ndarray,
                   idx1: np.ndarray, idx2: np.ndarray, K1: np.ndarray, K2: np.ndarray, *,
                   min_inliers: int, min_angle_deg: float, max_homography_ratio: float,
-                  max_error: float = 1.0) -> SeedCandidate:
-    """Relative pose from E = K2^T F K1 (section 3.3, steps 8-10), points and the seed criteria."""
+                  max_error: float = 1.0, h_ratio: float | None = None) -> SeedCandidate:
+    """Relative pose from E = K2^T F K1 (section 3.3, steps 8-10), points and the seed criteria.
+
+    `h_ratio`: the pair's homography ratio when already known (else computed here)."""
     n = len(x1)
     pose = hartley.pose_from_fundamental(F, K1, K2, x1, x2)
     if not pose.ok:
@@ -67,7 +69,8 @@ def evaluate_pair(name1: str, name2: str, F: np.ndarray, x1: np.ndarray, x2: np.
     cosang = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
     angles = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
     median_angle = float(np.median(angles)) if len(angles) else 0.0
-    h_ratio = _homography_ratio(x1, x2, max_error)
+    if h_ratio is None:
+        h_ratio = homography_ratio(x1, x2, max_error)
     kept = int(keep.sum())
     if kept < min_inliers:
         verdict = f"too few triangulated points ({kept} < {min_inliers})"
@@ -77,8 +80,9 @@ def evaluate_pair(name1: str, name2: str, F: np.ndarray, x1: np.ndarray, x2: np.
         verdict = f"planar or pure rotation ({h_ratio:.0%} of inliers fit a homography)"
     else:
         verdict = "ok"
-    # Inliers count most; the angle helps up to ~8 degrees (beyond, matching gets harder, not better).
-    score = kept * min(median_angle / 8.0, 1.0) * (1.0 - h_ratio) if verdict == "ok" else 0.0
+    # Points count, and the angle more: depth error grows as 1/angle, so up to ~8 degrees the angle
+    # is weighed squared (beyond, matching gets harder, not better).
+    score = kept * min(median_angle / 8.0, 1.0) ** 2 * (1.0 - h_ratio) if verdict == "ok" else 0.0
     return SeedCandidate(name1, name2, n, pose.R, pose.t, X[keep], np.asarray(idx1)[keep],
                          np.asarray(idx2)[keep], median_angle, h_ratio, float(score), verdict)
 

@@ -329,6 +329,28 @@ def continue_incremental(
     return dict(models)
 
 
+def incremental_from_scratch(
+    db_path: str | os.PathLike[str],
+    image_path: str | os.PathLike[str],
+    output_dir: str | os.PathLike[str],
+    *,
+    options: pycolmap.IncrementalPipelineOptions,
+    on_image_registered: Callable[[], None] | None = None,
+) -> dict[int, pycolmap.Reconstruction]:
+    """COLMAP's incremental mapper choosing its own seed pair, from the intrinsics in the database;
+    models go to ``output_dir/<i>``."""
+    check_database(db_path)
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _seed_everything(options.random_seed)
+    models = pycolmap.incremental_mapping(str(db_path), str(image_path), str(out), options,
+                                          next_image_callback=on_image_registered)
+    for idx, rec in models.items():
+        logger.info("incremental model %d (COLMAP's own seed): %d images registered, %d points",
+                    idx, rec.num_reg_images(), rec.num_points3D())
+    return dict(models)
+
+
 def global_mapping(
     db_path: str | os.PathLike[str],
     image_path: str | os.PathLike[str],

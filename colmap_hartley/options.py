@@ -72,11 +72,12 @@ class MappingOptions:
     refine_focal_length: bool = True
     multiple_models: bool = True
     # COLMAP's smallest triangulation angle (degrees). When the first mapping leaves more than
-    # `retry_unregistered` of the images out, it is run again with `relaxed_tri_angle`: a camera
-    # moving forward sees its points at fractions of a degree (lund: 15/29 at 1.5, 29/29 at 0.5).
+    # `retry_unregistered` of the images out, it is run again with `relaxed_tri_angle` (a camera
+    # moving forward sees its points at fractions of a degree: lund 15/29 at 1.5, 29/29 at 0.5),
+    # then with COLMAP choosing its own seed pair from our calibration; the most complete model wins.
     min_tri_angle: float = 1.5
     relaxed_tri_angle: float = 0.5
-    retry_unregistered: float = 0.1
+    retry_unregistered: float = 0.0
 
 
 @dataclass(kw_only=True)

@@ -138,8 +138,9 @@ def estimate_pairs(db_path: Path, images: dict[str, database.ImageRecord], optio
             logger.debug("pair %s / %s: %s", pm.name1, pm.name2, est.status)
             continue
         m = est.inlier_mask
+        stats = {**est.stats, "homography_ratio": initial_pair.homography_ratio(x1[m], x2[m], fo.max_error)}
         out.append(PairData(pm.name1, pm.name2, x1[m], x2[m], pm.matches[m, 0], pm.matches[m, 1], est.F,
-                            est.stats))
+                            stats))
     if not out:
         raise InitError("no pair has a usable fundamental matrix (too few consistent matches)")
     return out
@@ -180,23 +181,22 @@ def seed_focal(calib: calibration.Calibration, images_in: dict, name: str) -> fl
 
 def choose_seed(pairs: list[PairData], calib: calibration.Calibration, images_in: dict,
                 options: InitOptions, max_candidates: int = 40) -> tuple[initial_pair.SeedCandidate | None, list]:
-    """The best seed among the pairs whose focal lengths are known; failing that, among all pairs
-    with COLMAP's default guess for the unknown focal lengths."""
+    """The best seed among the pairs with the most inliers. Unknown focal lengths take COLMAP's
+    default guess, and halve the pair's score each: a known calibration is worth more than a few
+    more points, but not more than a usable triangulation angle (sacre_coeur: the only pair of
+    known focal lengths had a 1-degree angle and gave a worse model than a 2-degree pair of guesses)."""
     po = options.initial_pair
-    known = {n for n, f in calib.images.items() if f.focal is not None}
     evaluated = []
-    for pool in ([p for p in pairs if p.name1 in known and p.name2 in known], pairs):
-        for p in sorted(pool, key=lambda p: -len(p.x1))[:max_candidates]:
-            K1 = _intrinsics(seed_focal(calib, images_in, p.name1), images_in[p.name1].pp)
-            K2 = _intrinsics(seed_focal(calib, images_in, p.name2), images_in[p.name2].pp)
-            evaluated.append(initial_pair.evaluate_pair(
-                p.name1, p.name2, p.F, p.x1, p.x2, p.idx1, p.idx2, K1, K2, min_inliers=po.min_inliers,
-                min_angle_deg=po.min_triangulation_angle, max_homography_ratio=po.max_homography_ratio,
-                max_error=options.fundamental.max_error))
-        best = initial_pair.choose(evaluated)
-        if best is not None:
-            return best, evaluated
-    return None, evaluated
+    for p in sorted(pairs, key=lambda p: -len(p.x1))[:max_candidates]:
+        K1 = _intrinsics(seed_focal(calib, images_in, p.name1), images_in[p.name1].pp)
+        K2 = _intrinsics(seed_focal(calib, images_in, p.name2), images_in[p.name2].pp)
+        cand = initial_pair.evaluate_pair(
+            p.name1, p.name2, p.F, p.x1, p.x2, p.idx1, p.idx2, K1, K2, min_inliers=po.min_inliers,
+            min_angle_deg=po.min_triangulation_angle, max_homography_ratio=po.max_homography_ratio,
+            max_error=options.fundamental.max_error, h_ratio=p.stats.get("homography_ratio"))
+        cand.score *= 0.5 ** sum(calib.images[n].focal is None for n in (p.name1, p.name2))
+        evaluated.append(cand)
+    return initial_pair.choose(evaluated), evaluated
 
 
 # ------------------------------------------------------------------------------------ entry point
@@ -208,7 +208,8 @@ def _pair_report(e: calibration.PairEstimate, stats: dict) -> dict:
             "conditioning": fin(e.conditioning), "f1": fin(e.f1), "f2": fin(e.f2),
             "sigma1": fin(e.sigma1), "sigma2": fin(e.sigma2), "resample_ok_fraction": round(e.ok_fraction, 3),
             "pp_sensitivity1": fin(e.pp_sensitivity[0]), "pp_sensitivity2": fin(e.pp_sensitivity[1]),
-            "rms_sampson_px": fin(stats.get("rms_sampson_px", np.nan))}
+            "rms_sampson_px": fin(stats.get("rms_sampson_px", np.nan)),
+            "homography_ratio": fin(stats.get("homography_ratio", np.nan))}
 
 
 def init(db_path: str | Path, *, image_path: str | Path | None = None, output: str | Path = "hartley",
@@ -235,7 +236,8 @@ def init(db_path: str | Path, *, image_path: str | Path | None = None, output: s
     with timings.stage("calibrate"):
         images_in = _image_inputs(images, shared_db_cameras=True)
         calib = calibration.calibrate(
-            [calibration.PairInput(p.name1, p.name2, p.F, p.x1, p.x2) for p in pairs], images_in,
+            [calibration.PairInput(p.name1, p.name2, p.F, p.x1, p.x2, p.stats["homography_ratio"])
+             for p in pairs], images_in,
             options.calibration)
     unknown = sorted(n for n, f in calib.images.items() if f.focal is None)
     if unknown:
@@ -296,33 +298,55 @@ def run_mapping(db_path: Path, image_path: Path | None, output: Path, init_rec, 
                                       min_model_size=mo.min_model_size)
     if mo.mapper != "incremental":
         raise ValueError(f"Unknown mapper: {mo.mapper!r}")
-    def incremental(tri_angle: float, out: Path) -> dict:
-        bar = tqdm(total=len(images), initial=2, desc="mapping", unit="image", disable=not progress)
+    kwargs = dict(num_threads=options.num_threads, seed=options.seed,
+                  abs_pose_min_num_inliers=mo.abs_pose_min_num_inliers, min_model_size=mo.min_model_size,
+                  refine_focal_length=mo.refine_focal_length, multiple_models=mo.multiple_models,
+                  constant_camera_ids=constant)
+
+    def attempt(name: str, out: Path, tri_angle: float, own_seed: bool) -> dict:
+        bar = tqdm(total=len(images), initial=2 if own_seed else 0, desc=f"mapping ({name})", unit="image",
+                   disable=not progress)
         try:
-            return mapping.continue_incremental(
-                db_path, image_dir, output / "init", out, on_image_registered=lambda: bar.update(1),
-                overwrite=True, num_threads=options.num_threads, seed=options.seed,
-                abs_pose_min_num_inliers=mo.abs_pose_min_num_inliers, min_model_size=mo.min_model_size,
-                refine_focal_length=mo.refine_focal_length, multiple_models=mo.multiple_models,
-                constant_camera_ids=constant, min_tri_angle=tri_angle)
+            if own_seed:
+                return mapping.continue_incremental(
+                    db_path, image_dir, output / "init", out, on_image_registered=lambda: bar.update(1),
+                    overwrite=True, min_tri_angle=tri_angle, **kwargs)
+            return mapping.incremental_from_scratch(
+                db_path, image_dir, out, options=mapping.incremental_options(min_tri_angle=tri_angle, **kwargs),
+                on_image_registered=lambda: bar.update(1))
         finally:
             bar.close()
 
-    def registered(models: dict) -> int:
-        return max((m.num_reg_images() for m in models.values()), default=0)
+    def quality(models: dict) -> tuple:
+        best = max(models.values(), key=lambda m: m.num_reg_images(), default=None)
+        if best is None:
+            return (0, 0.0)
+        return (best.num_reg_images(), -(best.compute_mean_reprojection_error() or 0.0))
 
-    models = incremental(mo.min_tri_angle, sparse)
-    if registered(models) < (1.0 - mo.retry_unregistered) * len(images) and mo.relaxed_tri_angle < mo.min_tri_angle:
-        logger.info("%d of %d images registered: mapping again with points triangulated from %.2g degrees",
-                    registered(models), len(images), mo.relaxed_tri_angle)
-        retry_dir = output / "sparse-retry"
-        retry = incremental(mo.relaxed_tri_angle, retry_dir)
-        if registered(retry) > registered(models):
-            shutil.rmtree(sparse)
-            retry_dir.rename(sparse)
-            models = retry
+    # Our seed first. When images are left out: the same with points triangulated from smaller
+    # angles (forward motion: lund 15/29 -> 29/29), then COLMAP choosing its own seed from our
+    # calibration (sacre_coeur: 9/10 -> 10/10). The most complete model wins.
+    attempts = [("seed", mo.min_tri_angle, True)]
+    if mo.relaxed_tri_angle < mo.min_tri_angle:
+        attempts.append(("seed, small angles", mo.relaxed_tri_angle, True))
+    attempts.append(("COLMAP's seed", mo.min_tri_angle, False))
+    models, best_dir = {}, None
+    for i, (name, tri, own) in enumerate(attempts):
+        if i and quality(models)[0] > (1.0 - mo.retry_unregistered) * len(images) - 1e-9:
+            break
+        if i:
+            logger.info("%d of %d images registered: mapping again (%s)", quality(models)[0], len(images), name)
+        out = sparse if i == 0 else output / f"sparse-try{i}"
+        result = attempt(name, out, tri, own)
+        if quality(result) > quality(models):
+            if best_dir is not None and best_dir != out:
+                shutil.rmtree(best_dir, ignore_errors=True)
+            models, best_dir = result, out
         else:
-            shutil.rmtree(retry_dir)
+            shutil.rmtree(out, ignore_errors=True)
+    if best_dir is not None and best_dir != sparse:
+        shutil.rmtree(sparse, ignore_errors=True)
+        best_dir.rename(sparse)
     return models
 
 
