@@ -29,6 +29,7 @@ unstable before they become impossible; callers choose how much they trust a pai
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,26 +59,7 @@ RANK_TOLERANCE = 1e-6
 # Eq. (9). E permutes and negates columns: V = W E is [-w2, w1, w3].
 _E = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
-# 2 x 2 minors of two rows of a 4 x 4 matrix, over the column pairs in this order. The complement of
-# pair k is pair 5 - k; the signs are those of the Laplace expansion along two rows.
-_PAIR_J = np.array([0, 0, 0, 1, 1, 2])
-_PAIR_K = np.array([1, 2, 3, 2, 3, 3])
-# The cofactor of column c is a 3 x 3 determinant over the other columns (i, j, k), expanded along
-# one row: the minors of (j, k), (i, k), (i, j) of the two remaining rows.
-_OTHER = np.array([[j for j in range(4) if j != c] for c in range(4)])
-_PAIR_INDEX = {(int(j), int(k)): n for n, (j, k) in enumerate(zip(_PAIR_J, _PAIR_K))}
-_OTHER_MINORS = np.array([[_PAIR_INDEX[(o[1], o[2])], _PAIR_INDEX[(o[0], o[2])], _PAIR_INDEX[(o[0], o[1])]]
-                          for o in _OTHER.tolist()])
-_COLUMN_SIGNS = np.array([1.0, -1.0, 1.0, -1.0])[:, None]
-
-# Rows of M1 and Mx are the entries f11, f12, f21, f22 (eq. 23): their (p, q), 0-based.
-_ROW_P = np.array([0, 0, 1, 1])
-_ROW_Q = np.array([0, 1, 0, 1])
-# The entries of f and g that eq. (25) reads: (3, 1), (3, 2), (1, 3), (2, 3), 0-based.
-_ENTRY_P = np.array([2, 2, 0, 1])
-_ENTRY_Q = np.array([0, 1, 2, 2])
-
-_CHUNK = 4096  # batch items processed at once: the temporaries stay in cache
+_CHUNK = 4096  # batch items processed at once: the temporaries stay in cache (L2)
 
 
 @dataclass(frozen=True)
@@ -116,233 +98,347 @@ class RelativePose:
         return self.status == STATUS_NAMES[STATUS_OK]
 
 
+
 # ---------------------------------------------------------------------------------------------
-# Small linear algebra on many matrices at once, stored "structure of arrays": the batch axis is
-# LAST (a vector is [3, N], a matrix [3, 3, N]), so that every operation runs over contiguous
-# length-N rows. LAPACK's per-call overhead on 3 x 3 matrices would cost more than the algorithm.
+# The solver is written once, entry by entry, for the batch and for single calls. A matrix is a
+# tuple of its entries, row-major, and every entry is either a numpy array over the batch (the
+# batch axis, contiguous) or a Python float (a single call). Only + - * /, sqrt, abs, copysign,
+# comparisons and selections appear, which are correctly rounded or exact both in numpy and in
+# Python: a batch gives exactly the numbers of single calls. No stacking, gathering or reduction
+# (their order of summation could depend on the batch size), and the per-item cost of a single
+# call is that of Python float arithmetic instead of numpy's per-call overhead.
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross products of [3, N] vectors."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+class _ArrayOps:
+    """The primitives on numpy arrays (used under np.errstate(all="ignore"))."""
+
+    where = staticmethod(np.where)
+    sqrt = staticmethod(np.sqrt)
+    div = staticmethod(np.true_divide)
+    copysign = staticmethod(np.copysign)
+    maximum = staticmethod(np.maximum)
+    isfinite = staticmethod(np.isfinite)
+    any = staticmethod(np.any)
+    all = staticmethod(np.all)
 
 
-# Sums are written out term by term (not einsum or BLAS) so that every item's arithmetic is the same
-# whatever the batch size: a batch gives exactly the numbers of single calls.
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+def _float_div(a: float, b: float) -> float:
+    """a / b with IEEE semantics (numpy's): +-inf or NaN when b == 0."""
+    try:
+        return a / b
+    except ZeroDivisionError:
+        if a != a or a == 0.0:
+            return math.nan
+        return math.copysign(math.inf, a) * math.copysign(1.0, b)
 
 
-def _frobenius2(G: np.ndarray) -> np.ndarray:
-    return _dot(G[0], G[0]) + _dot(G[1], G[1]) + _dot(G[2], G[2])
+class _FloatOps:
+    """The same primitives on Python floats, with numpy's results for NaN, inf and division by 0."""
+
+    @staticmethod
+    def where(c, a, b):
+        return a if c else b
+
+    @staticmethod
+    def sqrt(x: float) -> float:
+        return math.sqrt(x) if x >= 0.0 else math.nan  # NaN stays NaN, -0.0 stays -0.0
+
+    @staticmethod
+    def maximum(a: float, b: float) -> float:
+        return a if (a >= b or a != a) else b  # NaN propagates, as np.maximum
+
+    div = staticmethod(_float_div)
+    copysign = staticmethod(math.copysign)
+    isfinite = staticmethod(math.isfinite)
+    any = staticmethod(bool)
+    all = staticmethod(bool)
 
 
-def _signed_sum(t: np.ndarray) -> np.ndarray:
-    """sum_k sign_k t[k] over the six column pairs, signs (+, -, +, +, -, +) of the Laplace expansion."""
-    return ((t[0] - t[1]) + (t[2] + t[3])) + (t[5] - t[4])
+#: Added to the half-angle norms of the 2 x 2 SVD: zero (by rounding) unless the singular values
+#: are equal to ~1e-135, where it picks a rotation (any is valid) instead of dividing 0 by 0.
+_TINY = 1e-150
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    return v / np.where(n > 0, n, 1.0)
+def _unit3(x, y, z, nsq, ops):
+    """(x, y, z) / sqrt(nsq), nsq its squared norm; left as it is when 0."""
+    n = ops.sqrt(nsq)
+    n = ops.where(n > 0, n, 1.0)
+    return x / n, y / n, z / n
 
 
-def _null_vector(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit null vector of rank-2 3 x 3 matrices ([3, 3, N], rows first) from the rows' cross products
-    (the largest of the three), and the squared Frobenius norm of the cofactor matrix."""
-    c01, c02, c12 = _cross(rows[0], rows[1]), _cross(rows[0], rows[2]), _cross(rows[1], rows[2])
-    n01, n02, n12 = (_dot(c, c) for c in (c01, c02, c12))
-    n = np.where(n01 >= np.maximum(n02, n12), c01, np.where(n02 >= n12, c02, c12))
-    return _unit(n), n01 + n02 + n12
+def _null_vectors(G, ops):
+    """Unit right and left null vectors w3, u3 of rank-2 3 x 3 matrices (G w3 = 0, u3^T G = 0) from
+    the cross products of the rows, resp. columns (the largest of the three), and the squared
+    Frobenius norm of the cofactor matrix. The column cross products are the row cross products'
+    entries: both come from the 9 cofactors."""
+    maximum, where = ops.maximum, ops.where
+    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
+    x0, x1, x2 = g01 * g12 - g02 * g11, g02 * g10 - g00 * g12, g00 * g11 - g01 * g10  # row0 x row1
+    y0, y1, y2 = g01 * g22 - g02 * g21, g02 * g20 - g00 * g22, g00 * g21 - g01 * g20  # row0 x row2
+    z0, z1, z2 = g11 * g22 - g12 * g21, g12 * g20 - g10 * g22, g10 * g21 - g11 * g20  # row1 x row2
+    # col0 x col1 = (z2, -y2, x2), col0 x col2 = (-z1, y1, -x1), col1 x col2 = (z0, -y0, x0).
+    qx0, qx1, qx2, qy0, qy1, qy2, qz0, qz1, qz2 = (
+        x0 * x0, x1 * x1, x2 * x2, y0 * y0, y1 * y1, y2 * y2, z0 * z0, z1 * z1, z2 * z2)
+    n01, n02, n12 = qx0 + qx1 + qx2, qy0 + qy1 + qy2, qz0 + qz1 + qz2
+    m01, m02, m12 = qz2 + qy2 + qx2, qz1 + qy1 + qx1, qz0 + qy0 + qx0
+    adj2 = n01 + n02 + n12
+    # Right: the largest of the row cross products (its squared norm is the largest norm).
+    big = maximum(n02, n12)
+    first, second = n01 >= big, n02 >= n12
+    w3 = _unit3(where(first, x0, where(second, y0, z0)), where(first, x1, where(second, y1, z1)),
+                where(first, x2, where(second, y2, z2)), maximum(n01, big), ops)
+    # Left: the largest of the column cross products.
+    big = maximum(m02, m12)
+    first, second = m01 >= big, m02 >= m12
+    u3 = _unit3(where(first, z2, where(second, -z1, z0)), where(first, -y2, where(second, y1, -y0)),
+                where(first, x2, where(second, -x1, x0)), maximum(m01, big), ops)
+    return w3, u3, adj2, (z0, z1, z2)
 
 
-def _complement_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit vectors b1, b2 with [b1, b2, n] a rotation (det +1): b1 = n x e for the axis e most
-    orthogonal to n, b2 = n x b1."""
-    a = np.abs(n)
-    zero = np.zeros_like(n[0])
-    ex = _cross(n, np.array([zero + 1, zero, zero]))
-    ey = _cross(n, np.array([zero, zero + 1, zero]))
-    ez = _cross(n, np.array([zero, zero, zero + 1]))
-    b1 = _unit(np.where((a[0] <= a[1]) & (a[0] <= a[2]), ex, np.where(a[1] <= a[2], ey, ez)))
-    return b1, _cross(n, b1)
+def _complement_basis(n, ops):
+    """Unit vectors b1, b2 with [b1, b2, n] a rotation (det +1), n a unit vector: the branchless
+    basis of Duff et al. (JCGT 2017), accurate for every n (|sign + n3| >= 1)."""
+    n0, n1, n2 = n
+    sign = ops.copysign(1.0, n2)
+    a = -1.0 / (sign + n2)
+    b = n0 * n1 * a
+    sn0 = sign * n0
+    return (1.0 + sn0 * n0 * a, sign * b, -sn0), (b, sign + n1 * n1 * a, -n1)
 
 
-def _svd_rank2(G: np.ndarray):
-    """SVD G = U diag(r, s, 0) W^T of rank-2 matrices [3, 3, N] with det(U) = det(W) = +1.
+def _half_angle(x, y, m, ops):
+    """cos and sin of atan2(y, x) / 2 (in [-pi/2, pi/2]) given m = |(x, y)|, without cancellation:
+    they are proportional to (m + x, y) and, for x < 0, to (|y|, sign(y) (m - x))."""
+    where = ops.where
+    P = (m + abs(x)) + _TINY
+    pos = x >= 0
+    t = ops.sqrt(P * P + y * y)
+    return where(pos, P, abs(y)) / t, where(pos, y, ops.copysign(P, y)) / t
+
+
+def _svd_rank2(G, ops, need_rank: bool):
+    """SVD G = U diag(r, s, 0) W^T of rank-2 3 x 3 matrices with det(U) = det(W) = +1.
 
     Closed form: the null vectors from cross products, then the 2 x 2 SVD of G restricted to their
-    orthogonal complements. Returns U, r, s, W ([3, 3, N]: U[i, j] is row i, column j) and sigma3 /
-    sigma2 as estimated from det(G).
+    orthogonal complements. Returns U and V = W E (eq. 9) as 9-tuples (row-major), r, s and
+    sigma3 / sigma2 as estimated from det(G) (None unless need_rank).
     """
-    w3, adj2 = _null_vector(G)  # G w3 = 0
-    u3, _ = _null_vector(G.transpose(1, 0, 2))  # u3^T G = 0
-    a1, a2 = _complement_basis(u3)
-    b1, b2 = _complement_basis(w3)
-    Gb1 = G[:, 0] * b1[0] + G[:, 1] * b1[1] + G[:, 2] * b1[2]
-    Gb2 = G[:, 0] * b2[0] + G[:, 1] * b2[1] + G[:, 2] * b2[2]
-    a, b, c, d = _dot(a1, Gb1), _dot(a1, Gb2), _dot(a2, Gb1), _dot(a2, Gb2)
+    sqrt = ops.sqrt
+    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
+    w3, u3, adj2, c12 = _null_vectors(G, ops)
+    (a10, a11, a12), (a20, a21, a22) = _complement_basis(u3, ops)
+    (b10, b11, b12), (b20, b21, b22) = _complement_basis(w3, ops)
+    # G b1, G b2, then the 2 x 2 matrix [[a, b], [c, d]] = [a1, a2]^T G [b1, b2].
+    h0, h1, h2 = g00 * b10 + g01 * b11 + g02 * b12, g10 * b10 + g11 * b11 + g12 * b12, g20 * b10 + g21 * b11 + g22 * b12
+    k0, k1, k2 = g00 * b20 + g01 * b21 + g02 * b22, g10 * b20 + g11 * b21 + g12 * b22, g20 * b20 + g21 * b21 + g22 * b22
+    a, b = a10 * h0 + a11 * h1 + a12 * h2, a10 * k0 + a11 * k1 + a12 * k2
+    c, d = a20 * h0 + a21 * h1 + a22 * h2, a20 * k0 + a21 * k1 + a22 * k2
+    del h0, h1, h2, k0, k1, k2
     # 2 x 2 SVD [[a, b], [c, d]] = Rot(phi) diag(sx, sy) Rot(theta), from its conformal and
-    # anti-conformal parts (sx >= |sy|).
-    e_, f_, g_, h_ = (a + d) / 2, (a - d) / 2, (c + b) / 2, (c - b) / 2
-    q, p = np.hypot(e_, h_), np.hypot(f_, g_)
+    # anti-conformal parts (sx >= |sy|): with alpha = atan2(g_, f_) and beta = atan2(h_, e_),
+    # theta = (beta - alpha) / 2 and phi = (beta + alpha) / 2, whose cosines and sines are formed
+    # from those of the half angles (exactly these angles: no trigonometric function needed).
+    e_, f_, g_, h_ = (a + d) * 0.5, (a - d) * 0.5, (c + b) * 0.5, (c - b) * 0.5
+    q, p = sqrt(e_ * e_ + h_ * h_), sqrt(f_ * f_ + g_ * g_)
     sx, sy = q + p, q - p
-    alpha, beta = np.arctan2(g_, f_), np.arctan2(h_, e_)
-    theta, phi = (beta - alpha) / 2, (beta + alpha) / 2
-    cp, sp, ct, st = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta)
-    flip = np.where(sy < 0, -1.0, 1.0)  # s = |sy|: the sign moves into U's 2nd column, and into u3
-    U = np.stack([cp * a1 + sp * a2, flip * (cp * a2 - sp * a1), flip * u3], axis=1)  # keeps det +1
-    W = np.stack([ct * b1 - st * b2, st * b1 + ct * b2, w3], axis=1)  # Rot(theta) = W2^T
-    r, s = sx, np.abs(sy)
-    det = _dot(G[0], _cross(G[1], G[2]))
-    # ||adj G||_F^2 = s1^2 s2^2 + s1^2 s3^2 + s2^2 s3^2 and det = s1 s2 s3: s3/s2 ~ |det| s1 / ||adj||^2.
-    rank_ratio = np.abs(det) * r / np.where(adj2 > 0, adj2, np.inf)
-    return U, r, s, W, rank_ratio
+    ca, sa = _half_angle(f_, g_, p, ops)  # alpha / 2
+    cb, sb = _half_angle(e_, h_, q, ops)  # beta / 2
+    cp, sp = cb * ca - sb * sa, sb * ca + cb * sa
+    ct, st = cb * ca + sb * sa, sb * ca - cb * sa
+    flip = ops.where(sy < 0, -1.0, 1.0)  # s = |sy|: the sign moves into U's 2nd column, and into u3
+    fcp, fsp, mst = flip * cp, flip * sp, -st
+    # U = [cp a1 + sp a2, flip (cp a2 - sp a1), flip u3] keeps det +1; W = [ct b1 - st b2,
+    # st b1 + ct b2, w3] (Rot(theta) = W2^T) and V = W E = [-w2, w1, w3].
+    U = (cp * a10 + sp * a20, fcp * a20 - fsp * a10, flip * u3[0],
+         cp * a11 + sp * a21, fcp * a21 - fsp * a11, flip * u3[1],
+         cp * a12 + sp * a22, fcp * a22 - fsp * a12, flip * u3[2])
+    V = (mst * b10 - ct * b20, ct * b10 - st * b20, w3[0],
+         mst * b11 - ct * b21, ct * b11 - st * b21, w3[1],
+         mst * b12 - ct * b22, ct * b12 - st * b22, w3[2])
+    r, s = sx, abs(sy)
+    rank_ratio = None
+    if need_rank:
+        det = g00 * c12[0] + g01 * c12[1] + g02 * c12[2]  # row0 . (row1 x row2)
+        # ||adj G||_F^2 = s1^2 s2^2 + s1^2 s3^2 + s2^2 s3^2 and det = s1 s2 s3: s3/s2 ~ |det| s1 / ||adj||^2.
+        rank_ratio = abs(det) * r / ops.where(adj2 > 0, adj2, math.inf)
+    return U, V, r, s, rank_ratio
+
+
+# Column pairs (j, k) of a 4 x 4 matrix, in this order; the complement of pair n is pair 5 - n,
+# and the signs of the Laplace expansion along two rows are (+, -, +, +, -, +).
+_PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 
 
 def _minor_quadratics(A0, A1, B0, B1):
-    """2 x 2 minors of the rows (A0 - x B0, A1 - x B1) ([4, N] each) over the column pairs, as
-    quadratics c0 + c1 x + c2 x^2 ([6, N] each)."""
-    j, k = _PAIR_J, _PAIR_K
-    a0j, a0k, a1j, a1k = A0[j], A0[k], A1[j], A1[k]
-    b0j, b0k, b1j, b1k = B0[j], B0[k], B1[j], B1[k]
-    c0 = a0j * a1k - a0k * a1j
-    c1 = b0k * a1j + a0k * b1j - a0j * b1k - b0j * a1k
-    c2 = b0j * b1k - b0k * b1j
+    """2 x 2 minors of the rows (A0 - x B0, A1 - x B1) (4-tuples) over the column pairs, as
+    quadratics c0 + c1 x + c2 x^2 (three 6-tuples). A0 and A1 are rows (p, 0) and (p, 1) of M1: their
+    first three columns, v_q3 U_p., are proportional, so the constant terms of the pairs among them
+    vanish exactly (None)."""
+    c0, c1, c2 = [], [], []
+    for j, k in _PAIRS:
+        a0j, a0k, a1j, a1k, b0j, b0k, b1j, b1k = A0[j], A0[k], A1[j], A1[k], B0[j], B0[k], B1[j], B1[k]
+        c0.append(a0j * a1k - a0k * a1j if k == 3 else None)
+        c1.append(b0k * a1j + a0k * b1j - a0j * b1k - b0j * a1k)
+        c2.append(b0j * b1k - b0k * b1j)
     return c0, c1, c2
 
 
-def _cofactor_rows(row_a: np.ndarray, row_b: np.ndarray, minors: np.ndarray):
-    """(-1)^c times the 3 x 3 determinants of columns != c expanded along row_a, resp. row_b, with the
-    2 x 2 minors [6, N] of the two other rows: cofactor rows of a 4 x 4 matrix up to a row sign."""
-    m = minors[_OTHER_MINORS]  # [4, 3, N]
-    ra, rb = row_a[_OTHER], row_b[_OTHER]
-    ca = (ra[:, 0] * m[:, 0] - ra[:, 1] * m[:, 1] + ra[:, 2] * m[:, 2]) * _COLUMN_SIGNS
-    cb = (rb[:, 0] * m[:, 0] - rb[:, 1] * m[:, 1] + rb[:, 2] * m[:, 2]) * _COLUMN_SIGNS
-    return ca, cb
+def _minors(A0, A1):
+    """2 x 2 minors of the rows A0, A1 (4-tuples) over the column pairs (a 6-tuple)."""
+    return [A0[j] * A1[k] - A0[k] * A1[j] for j, k in _PAIRS]
+
+
+def _signed_sum(e):
+    """sum_n sign_n e[n] over the six column pairs, signs (+, -, +, +, -, +) of the Laplace expansion."""
+    return ((e[0] - e[1]) + (e[2] + e[3])) + (e[5] - e[4])
+
+
+def _cofactor_row(row, m):
+    """The 3 x 3 determinants over the columns != c (c = 0..3) of `row` and the two rows whose 2 x 2
+    minors are m (a 6-tuple, _PAIRS order), expanded along `row`: a cofactor row of a 4 x 4 matrix,
+    up to the signs (-1)^(row + c)."""
+    r0, r1, r2, r3 = row
+    m01, m02, m03, m12, m13, m23 = m
+    return (r1 * m23 - r2 * m13 + r3 * m12, r0 * m23 - r2 * m03 + r3 * m02,
+            r0 * m13 - r1 * m03 + r3 * m01, r0 * m12 - r1 * m02 + r2 * m01)
 
 
 # ---------------------------------------------------------------------------------------------
 # Section 3.3, steps 2-7, on normalised matrices.
 
 
-def _magnifications_squared(G: np.ndarray):
-    """Hartley's k1^2 and k2^2 (k = 1 / f) of normalised rank-2 matrices G [3, 3, N].
+def _magnifications_squared(G, ops, need_rank: bool = True):
+    """Hartley's k1^2 and k2^2 (k = 1 / f) of normalised rank-2 matrices G (9-tuple).
 
-    Returns (k1sq, k2sq, status [N] int8, rank_ratio).
+    Returns (k1sq, k2sq, status, rank_ratio); rank_ratio is None unless need_rank.
     """
-    n = G.shape[2]
-    status = np.zeros(n, np.int8)
+    where, div, sqrt = ops.where, ops.div, ops.sqrt
     # Step 2: Q = U D W^T with det(U) = det(W) = +1; r, s the two largest singular values; V = W E.
-    U, r, s, W, rank_ratio = _svd_rank2(G)
-    V = np.stack([-W[:, 1], W[:, 0], W[:, 2]], axis=1)
-    # Step 3: M1 (eq. 23) and Mx (eq. 24), [4 rows, 4 columns, N].
-    Up, Vq = U[_ROW_P], V[_ROW_Q]  # [4, 3, N]: U_p. and V_q. of each row
-    u0, u1, u2, v0, v1, v2 = Up[:, 0], Up[:, 1], Up[:, 2], Vq[:, 0], Vq[:, 1], Vq[:, 2]
-    rs = r * s
-    M1 = np.stack([u0 * v2, u1 * v2, u2 * v2, r * u0 * v0 + s * u1 * v1], axis=1)
-    Mx = np.stack([-s * u2 * v0, -r * u2 * v1, r * u1 * v1 + s * u0 * v0, rs * u2 * v2], axis=1)
+    U, V, r, s, rank_ratio = _svd_rank2(G, ops, need_rank)
+    u00, u01, u02, u10, u11, u12, u20, u21, u22 = U
+    v00, v01, v02, v10, v11, v12, v20, v21, v22 = V
+    rs, mr, ms = r * s, -r, -s
+    # Step 3: M1 (eq. 23) and Mx (eq. 24): their rows are the entries f11, f12, f21, f22, i.e.
+    # (p, q) = (0, 0), (0, 1), (1, 0), (1, 1), 0-based, of U_p. and V_q.
+    M1, Mx = [], []
+    for up0, up1, up2 in ((u00, u01, u02), (u10, u11, u12)):
+        ru0, su1, ru1, su0, msu2, mru2, rsu2 = r * up0, s * up1, r * up1, s * up0, ms * up2, mr * up2, rs * up2
+        for vq0, vq1, vq2 in ((v00, v01, v02), (v10, v11, v12)):
+            M1.append((up0 * vq2, up1 * vq2, up2 * vq2, ru0 * vq0 + su1 * vq1))
+            Mx.append((msu2 * vq0, mru2 * vq1, ru1 * vq1 + su0 * vq0, rsu2 * vq2))
     # p(x) = det(M1 - x Mx) = a1 x + a3 x^3, exactly, by the Laplace expansion along rows (1, 2):
     # every 2 x 2 minor of M1 - x Mx is a quadratic in x. (The coefficients of x^0, x^2 and x^4
     # vanish by the paper's three identities and are not needed.)
     t0, t1, t2 = _minor_quadratics(M1[0], M1[1], Mx[0], Mx[1])
     d0, d1, d2 = _minor_quadratics(M1[2], M1[3], Mx[2], Mx[3])
-    a1 = _signed_sum(t0 * d1[::-1] + t1 * d0[::-1])
-    a3 = _signed_sum(t1 * d2[::-1] + t2 * d1[::-1])
+    # The coefficients of x and x^3 of sum_n sign_n t_n(x) d_(5-n)(x); t0[n] = 0 for n = 0, 1, 3
+    # and d0[5 - n] = 0 for n = 2, 4, 5 drop out of a1.
+    a1 = _signed_sum([t1[0] * d0[5], t1[1] * d0[4], t0[2] * d1[3], t1[3] * d0[2], t0[4] * d1[1], t0[5] * d1[0]])
+    a3 = _signed_sum([t1[n] * d2[5 - n] + t2[n] * d1[5 - n] for n in range(6)])
+    del t0, t1, t2, d0, d1, d2
     # Step 4: the non-zero roots are +-sqrt(-a1 / a3); either gives the same k^2 (Prop. 5.3).
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x2 = -a1 / a3
-    real = np.isfinite(x2) & (x2 > 0)
-    status[~real] = STATUS_NO_REAL_ROOT
-    x = np.sqrt(np.where(real, x2, 1.0))
+    x2 = div(-a1, a3)
+    real = ops.isfinite(x2) & (x2 > 0)
+    x = sqrt(where(real, x2, 1.0))
     # Step 5: (M1 - x Mx)(alpha, beta, gamma, 1)^T = 0 (eq. 22). Every row of the cofactor matrix of
     # a singular 4 x 4 matrix is in its null space: take the largest, built from the minors at x.
-    A = M1 - x * Mx
-    c1_, c0_ = _cofactor_rows(A[0], A[1], d0 + x * (d1 + x * d2))
-    c3_, c2_ = _cofactor_rows(A[2], A[3], t0 + x * (t1 + x * t2))
-    C = np.stack([c0_, -c1_, c2_, -c3_])  # [row j, column, N], row signs (-1)^j
-    best = np.argmax(C[:, 0] * C[:, 0] + C[:, 1] * C[:, 1] + C[:, 2] * C[:, 2] + C[:, 3] * C[:, 3], axis=0)
-    nv = np.take_along_axis(C, best[None, None, :], axis=0)[0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        alpha, beta, gamma = nv[0] / nv[3], nv[1] / nv[3], nv[2] / nv[3]
+    A = [tuple(m - x * n for m, n in zip(m1, mx)) for m1, mx in zip(M1, Mx)]
+    del M1, Mx
+    tx, dx = _minors(A[0], A[1]), _minors(A[2], A[3])
+    # Cofactor rows 1, 2 (from rows 2, 1 of A and the minors of rows 3, 4), rows 3, 4 (from rows 4,
+    # 3 and the minors of rows 1, 2), up to signs that cancel in the ratios below.
+    C = (_cofactor_row(A[1], dx), _cofactor_row(A[0], dx), _cofactor_row(A[3], tx), _cofactor_row(A[2], tx))
+    del A, dx, tx
+    n0, n1, n2, n3 = (c0 * c0 + c1 * c1 + c2 * c2 + c3 * c3 for c0, c1, c2, c3 in C)
+    f01, f23 = n0 >= n1, n2 >= n3  # the first largest row, as argmax
+    f = ops.maximum(n0, n1) >= ops.maximum(n2, n3)
+    nv = [where(f, where(f01, c0, c1), where(f23, c2, c3)) for c0, c1, c2, c3 in zip(*C)]
+    del C
+    # The column signs (+, -, +, -) of the cofactors: (alpha, beta, gamma) = (-c0, c1, -c2) / c3.
+    alpha, beta, gamma = div(-nv[0], nv[3]), div(nv[1], nv[3]), div(-nv[2], nv[3])
     # Step 6: f = U X V^T and g = U X* V^T with X of eq. (16) and X* of eq. (18); only the entries
-    # that eq. (25) reads are formed.
-    up, vq = U[_ENTRY_P], V[_ENTRY_Q]  # [4, 3, N]
-    u0, u1, u2, v0, v1, v2 = up[:, 0], up[:, 1], up[:, 2], vq[:, 0], vq[:, 1], vq[:, 2]
-    f = (alpha * u0 + beta * u1 + gamma * u2) * v2 + r * u0 * v0 + s * u1 * v1
-    g = gamma * (s * u0 * v0 + r * u1 * v1) - u2 * (s * alpha * v0 + r * beta * v1 - rs * v2)
+    # that eq. (25) reads are formed: (3, 1), (3, 2), (1, 3), (2, 3), 0-based (p, q) below.
+    sal, rbe = s * alpha, r * beta
+    fs, gs = [], []
+    for (up0, up1, up2), vqs in (((u20, u21, u22), ((v00, v01, v02), (v10, v11, v12))),
+                                 ((u00, u01, u02), ((v20, v21, v22),)), ((u10, u11, u12), ((v20, v21, v22),))):
+        lin, ru0, su1, su0, ru1 = alpha * up0 + beta * up1 + gamma * up2, r * up0, s * up1, s * up0, r * up1
+        for vq0, vq1, vq2 in vqs:
+            fs.append(lin * vq2 + ru0 * vq0 + su1 * vq1)
+            gs.append(gamma * (su0 * vq0 + ru1 * vq1) - up2 * (sal * vq0 + rbe * vq1 - rs * vq2))
+    f0, f1, f2, f3 = fs
+    g0, g1, g2, g3 = gs
     # Step 7, eq. (25): k2^2 = x g31/f31 = x g32/f32 and k1^2 = f13/(x g13) = f23/(x g23). The two
     # expressions of each agree (Prop. 5.1); their least-squares combination stays defined when one
     # of the entries vanishes.
-    with np.errstate(divide="ignore", invalid="ignore"):
-        k2sq = x * (g[0] * f[0] + g[1] * f[1]) / (f[0] * f[0] + f[1] * f[1])
-        k1sq = (f[2] * g[2] + f[3] * g[3]) / (x * (g[2] * g[2] + g[3] * g[3]))
-    finite = np.isfinite(k1sq) & np.isfinite(k2sq) & (k1sq != 0) & (k2sq != 0)
-    both_negative = finite & (k1sq < 0) & (k2sq < 0)
-    mixed = finite & ((k1sq < 0) != (k2sq < 0))  # Prop. 5.2 rules this out but for round-off
-    pending = status == STATUS_OK
-    status[pending & both_negative] = STATUS_NEGATIVE_K2
-    status[pending & (~finite | mixed)] = STATUS_DEGENERATE
+    k2sq = div(x * (g0 * f0 + g1 * f1), f0 * f0 + f1 * f1)
+    k1sq = div(f2 * g2 + f3 * g3, x * (g2 * g2 + g3 * g3))
+    isfinite = ops.isfinite
+    finite = isfinite(k1sq) & isfinite(k2sq) & (k1sq != 0) & (k2sq != 0)
+    neg1 = k1sq < 0
+    same_sign = neg1 == (k2sq < 0)  # Prop. 5.2 rules out mixed signs but for round-off
+    status = where(real, where(finite & same_sign, where(neg1, STATUS_NEGATIVE_K2, STATUS_OK), STATUS_DEGENERATE),
+                   STATUS_NO_REAL_ROOT)
     return k1sq, k2sq, status, rank_ratio
 
 
-def _normalise(F: np.ndarray, pp1: np.ndarray, pp2: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """G = S T2^T F T1 S / |.| ([3, 3, N]): origin at the principal points, unit `scale`, unit norm.
+def _frobenius2(G):
+    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
+    return ((g00 * g00 + g01 * g01 + g02 * g02) + (g10 * g10 + g11 * g11 + g12 * g12)
+            + (g20 * g20 + g21 * g21 + g22 * g22))
+
+
+def _normalise(F, px1, py1, px2, py2, scale, ops):
+    """G = S T2^T F T1 S / |.| (9-tuple): origin at the principal points, unit `scale`, unit norm.
 
     T moves the origin to the principal point (x_pixel = T x_centred), S = diag(scale, scale, 1),
     so that G's focal lengths are f / scale, of order 1.
     """
-    G = F.copy()
+    f00, f01, f02, f10, f11, f12, f20, f21, f22 = F
     # F T1: column 3 += px1 column 1 + py1 column 2; then T2^T (F T1): the same on the rows.
-    G[:, 2] += pp1[0] * G[:, 0] + pp1[1] * G[:, 1]
-    G[2] += pp2[0] * G[0] + pp2[1] * G[1]
-    G[:2, :2] *= scale * scale
-    G[:2, 2] *= scale
-    G[2, :2] *= scale
-    norm = np.sqrt(_frobenius2(G))
-    return G / np.where(norm > 0, norm, 1.0)
+    f02, f12, f22 = f02 + (px1 * f00 + py1 * f01), f12 + (px1 * f10 + py1 * f11), f22 + (px1 * f20 + py1 * f21)
+    f20, f21, f22 = f20 + (px2 * f00 + py2 * f10), f21 + (px2 * f01 + py2 * f11), f22 + (px2 * f02 + py2 * f12)
+    s2 = scale * scale
+    G = (f00 * s2, f01 * s2, f02 * scale, f10 * s2, f11 * s2, f12 * scale, f20 * scale, f21 * scale, f22)
+    norm = ops.sqrt(_frobenius2(G))
+    norm = ops.where(norm > 0, norm, 1.0)
+    return tuple(g / norm for g in G)
 
 
-def _conditioning(G: np.ndarray) -> np.ndarray:
-    """|p2^T G p1| of the normalised G: Bougnoux's vanishing factor, in [0, 1]."""
-    return np.abs(G[2, 2])
-
-
-def _focal_chunk(F, pp1, pp2, scale, min_conditioning, refine):
-    """The batch solver on one chunk: F [3, 3, N], pp [2, N], scale [N] (all structure of arrays)."""
-    valid = (
-        np.all(np.isfinite(F), axis=(0, 1)) & np.all(np.isfinite(pp1), axis=0)
-        & np.all(np.isfinite(pp2), axis=0) & np.isfinite(scale) & (scale > 0)
-    )
-    if not np.all(valid):  # placeholders keep the arithmetic quiet; these are reported invalid
-        F = np.where(valid, F, np.eye(3)[:, :, None])
-        pp1, pp2, scale = np.where(valid, pp1, 0.0), np.where(valid, pp2, 0.0), np.where(valid, scale, 1.0)
-    with np.errstate(all="ignore"):
-        G = _normalise(F, pp1, pp2, scale)
-        valid &= _frobenius2(G) > 0.5  # F == 0
-        conditioning = _conditioning(G)
-        k1sq, k2sq, status, rank_ratio = _magnifications_squared(G)
-        valid &= rank_ratio <= RANK_TOLERANCE
-        ok = status == STATUS_OK
-        if refine and np.any(ok):
-            # "Greater numerical accuracy is obtained by repeating the computation of k1 and k2 after
-            # replacing Q by Q'" (end of 3.2): Q' = K2 Q K1 with K = diag(1, 1, k) (step 8).
-            k1, k2 = np.sqrt(np.where(ok, k1sq, 1.0)), np.sqrt(np.where(ok, k2sq, 1.0))
-            Gp = G.copy()
-            Gp[2] *= k2
-            Gp[:, 2] *= k1
-            Gp /= np.sqrt(_frobenius2(Gp))
-            c1, c2, st2, _ = _magnifications_squared(Gp)
-            better = ok & (st2 == STATUS_OK)  # the revision is optional: keep pass 1 if it fails
-            k1sq = np.where(better, k1sq * c1, k1sq)
-            k2sq = np.where(better, k2sq * c2, k2sq)
-        status[conditioning < min_conditioning] = STATUS_DEGENERATE
-        status[~valid] = STATUS_INVALID
-        ok = status == STATUS_OK
-        f1 = np.where(ok, scale / np.sqrt(np.where(ok, k1sq, 1.0)), np.nan)
-        f2 = np.where(ok, scale / np.sqrt(np.where(ok, k2sq, 1.0)), np.nan)
-    conditioning = np.where(valid, conditioning, 0.0)
-    return f1, f2, status, conditioning
+def _focal_solve(F, px1, py1, px2, py2, scale, min_conditioning, refine, ops):
+    """The solver on one chunk (ops = _ArrayOps, entries [N]) or one item (ops = _FloatOps):
+    F a 9-tuple, the principal points' coordinates and scale. Returns (f1, f2, status, conditioning)."""
+    where, sqrt, isfinite = ops.where, ops.sqrt, ops.isfinite
+    valid = (scale > 0) & isfinite(scale)
+    for v in (px1, py1, px2, py2) + tuple(F):
+        valid = valid & isfinite(v)
+    if not ops.all(valid):  # placeholders keep the arithmetic quiet; these are reported invalid
+        F = tuple(where(valid, v, 1.0 if i % 4 == 0 else 0.0) for i, v in enumerate(F))
+        px1, py1, px2, py2 = (where(valid, v, 0.0) for v in (px1, py1, px2, py2))
+        scale = where(valid, scale, 1.0)
+    G = _normalise(F, px1, py1, px2, py2, scale, ops)
+    valid = valid & (_frobenius2(G) > 0.5)  # F == 0
+    conditioning = abs(G[8])  # |p2^T G p1| of the normalised G: Bougnoux's vanishing factor, in [0, 1]
+    k1sq, k2sq, status, rank_ratio = _magnifications_squared(G, ops)
+    valid = valid & (rank_ratio <= RANK_TOLERANCE)
+    ok = status == STATUS_OK
+    if refine and ops.any(ok):
+        # "Greater numerical accuracy is obtained by repeating the computation of k1 and k2 after
+        # replacing Q by Q'" (end of 3.2): Q' = K2 Q K1 with K = diag(1, 1, k) (step 8).
+        k1, k2 = sqrt(where(ok, k1sq, 1.0)), sqrt(where(ok, k2sq, 1.0))
+        g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
+        Gp = (g00, g01, g02 * k1, g10, g11, g12 * k1, g20 * k2, g21 * k2, (g22 * k2) * k1)
+        norm = sqrt(_frobenius2(Gp))
+        c1, c2, st2, _ = _magnifications_squared(tuple(ops.div(g, norm) for g in Gp), ops, need_rank=False)
+        better = ok & (st2 == STATUS_OK)  # the revision is optional: keep pass 1 if it fails
+        k1sq = where(better, k1sq * c1, k1sq)
+        k2sq = where(better, k2sq * c2, k2sq)
+    status = where(conditioning < min_conditioning, STATUS_DEGENERATE, status)
+    status = where(valid, status, STATUS_INVALID)
+    ok = status == STATUS_OK
+    f1 = where(ok, scale / sqrt(where(ok, k1sq, 1.0)), math.nan)
+    f2 = where(ok, scale / sqrt(where(ok, k2sq, 1.0)), math.nan)
+    return f1, f2, status, where(valid, conditioning, 0.0)
 
 
 def _points_batch(pp, n: int, name: str) -> np.ndarray:
@@ -352,6 +448,13 @@ def _points_batch(pp, n: int, name: str) -> np.ndarray:
     if pp.shape != (n, 2):
         raise ValueError(f"{name} must have shape (2,) or ({n}, 2), got {pp.shape}")
     return pp
+
+
+def _default_scale(pp1: np.ndarray, pp2: np.ndarray) -> np.ndarray:
+    """The mean distance of the principal points ([N, 2] each) from the pixel origin, at least 1."""
+    with np.errstate(invalid="ignore"):
+        scale = np.maximum(0.5 * (np.hypot(pp1[:, 0], pp1[:, 1]) + np.hypot(pp2[:, 0], pp2[:, 1])), 1.0)
+    return np.where(np.isfinite(scale), scale, 1.0)
 
 
 def focal_lengths_batch(
@@ -384,18 +487,19 @@ def focal_lengths_batch(
         raise ValueError(f"F must have shape (N, 3, 3), got {F.shape}")
     n = len(F)
     pp1, pp2 = _points_batch(pp1, n, "pp1"), _points_batch(pp2, n, "pp2")
-    if scale is None:
-        with np.errstate(invalid="ignore"):
-            scale = np.maximum(0.5 * (np.hypot(pp1[:, 0], pp1[:, 1]) + np.hypot(pp2[:, 0], pp2[:, 1])), 1.0)
-        scale = np.where(np.isfinite(scale), scale, 1.0)
-    scale = np.broadcast_to(np.asarray(scale, dtype=float), (n,))
+    scale = _default_scale(pp1, pp2) if scale is None else np.asarray(scale, dtype=float)
+    scale = np.broadcast_to(scale, (n,))
     out = [np.empty(n), np.empty(n), np.empty(n, np.int8), np.empty(n)]
-    for lo in range(0, n, _CHUNK):
-        sl = slice(lo, lo + _CHUNK)
-        soa = (np.ascontiguousarray(F[sl].transpose(1, 2, 0)), np.ascontiguousarray(pp1[sl].T),
-               np.ascontiguousarray(pp2[sl].T), np.ascontiguousarray(scale[sl]))
-        for o, v in zip(out, _focal_chunk(*soa, min_conditioning, refine)):
-            o[sl] = v
+    with np.errstate(all="ignore"):
+        for lo in range(0, n, _CHUNK):
+            sl = slice(lo, lo + _CHUNK)
+            # Structure of arrays: every entry a contiguous row over the chunk.
+            Fc = tuple(np.ascontiguousarray(F[sl].reshape(-1, 9).T))
+            (px1, py1), (px2, py2) = np.ascontiguousarray(pp1[sl].T), np.ascontiguousarray(pp2[sl].T)
+            res = _focal_solve(Fc, px1, py1, px2, py2, np.ascontiguousarray(scale[sl]), min_conditioning,
+                               refine, _ArrayOps)
+            for o, v in zip(out, res):
+                o[sl] = v
     return out[0], out[1], out[2], out[3]
 
 
@@ -403,17 +507,18 @@ def focal_lengths(F, pp1, pp2, *, scale=None, min_conditioning: float = DEFAULT_
                   refine: bool = True) -> FocalResult:
     """Hartley's two focal lengths from one fundamental matrix (see `focal_lengths_batch`).
 
+    The same code as the batch, on Python floats: exactly the batch's numbers.
     Never raises on bad values (NaN, inf, zero, rank 3): they come back as a status.
     """
     F = np.asarray(F, dtype=float)
     if F.shape != (3, 3):
         raise ValueError(f"F must have shape (3, 3), got {F.shape}")
     pp1, pp2 = np.asarray(pp1, float).reshape(1, 2), np.asarray(pp2, float).reshape(1, 2)
-    f1, f2, status, cond = focal_lengths_batch(
-        F[None], pp1, pp2, scale=None if scale is None else [scale],
-        min_conditioning=min_conditioning, refine=refine,
-    )
-    return FocalResult(float(f1[0]), float(f2[0]), STATUS_NAMES[int(status[0])], float(cond[0]))
+    s = float(_default_scale(pp1, pp2)[0]) if scale is None else float(scale)
+    (px1, py1), (px2, py2) = pp1[0].tolist(), pp2[0].tolist()
+    f1, f2, status, cond = _focal_solve(tuple(F.ravel().tolist()), px1, py1, px2, py2, s, min_conditioning,
+                                        refine, _FloatOps)
+    return FocalResult(f1, f2, STATUS_NAMES[status], cond)
 
 
 # ---------------------------------------------------------------------------------------------
