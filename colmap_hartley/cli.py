@@ -35,7 +35,9 @@ Examples:
   colmap-hartley init --demo                               built-in scene, no data needed
   colmap-hartley init --db project.db --image_path images  extract, match, calibrate, map
   colmap-hartley init --db project.db --config configs/few-images.toml
-Exit status: 0 done, 1 bad input or nothing could be reconstructed, 130 interrupted."""
+Exit status: 0 done; 1 bad input or nothing reconstructed; 2 done, but no focal length could be
+recovered from the images (every pair degenerate: the model starts from COLMAP's guess and its
+bundle adjustment); 130 interrupted (SIGINT or SIGTERM)."""
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -127,8 +129,11 @@ def summary(report: dict, truth: dict | None = None) -> str:
     for note in report["camera_sharing"]:
         lines.append("cameras: " + note)
     ip = report["initial_pair"]
-    lines.append(f"initial pair: {ip['image1']} + {ip['image2']} ({ip['points']} points, median "
-                 f"triangulation angle {ip['median_triangulation_angle_deg']:.1f} deg)")
+    if ip is None:
+        lines.append("initial pair: none of ours fit (see report.json); COLMAP chose its own")
+    else:
+        lines.append(f"initial pair: {ip['image1']} + {ip['image2']} ({ip['points']} points, median "
+                     f"triangulation angle {ip['median_triangulation_angle_deg']:.1f} deg)")
     err = report["mean_reprojection_error"]
     lines.append(f"registered {report['registered_images']}/{report['num_images']} images, "
                  f"{report['points3D']} points, mean reprojection error {_fmt(err, '{:.2f}')} px")
@@ -183,7 +188,15 @@ def run_init(args) -> int:
         report["truth_focal"] = truth
         (Path(report["output"]) / pipeline.REPORT_NAME).write_text(json.dumps(report, indent=2))
     print(summary(report, truth))
-    return 0 if report["registered_images"] >= 2 else 1
+    if report["registered_images"] < 2:
+        print("colmap-hartley: error: no model could be reconstructed", file=sys.stderr)
+        return 1
+    if all(im["focal_init"] is None for im in report["images"].values()):
+        print("colmap-hartley: no focal length could be recovered from these images (every pair is "
+              "degenerate or ill-conditioned, see report.json); the model starts from COLMAP's guess",
+              file=sys.stderr)
+        return 2
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import pycolmap
@@ -107,6 +107,8 @@ def ensure_features(
     max_image_size: int = -1,
     num_threads: int = 2,
     image_names: Iterable[str] | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
+    batch_size: int = 4,
 ) -> list[str]:
     """Import missing images and extract SIFT (CPU) for images that have no keypoints yet.
 
@@ -118,7 +120,9 @@ def ensure_features(
     a third of the keypoints. ``image_names`` restricts the work to these names (default: every
     image file under ``image_path``). Truncated JPEGs are skipped with a warning; files COLMAP
     cannot read are reported after extraction. Creates the database if it does not exist.
-    Returns the names that could not be processed.
+    Returns the names that could not be processed. ``on_progress(done, total)`` is called after
+    every ``batch_size`` images (pycolmap's extractor reports no progress of its own, so the images
+    go to it in batches when a callback is given).
     """
     if camera_mode not in _CAMERA_MODES:
         raise ValueError(f"camera_mode must be one of {sorted(_CAMERA_MODES)}, got {camera_mode!r}")
@@ -147,13 +151,6 @@ def ensure_features(
         logger.info("features: all %d images already extracted", len(good))
         return skipped
 
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = camera_model
-    if camera_mode == "single":
-        # Join the camera already used by the database's images instead of creating a new one.
-        cams = {r.camera_id for r in records.values()}
-        if len(cams) == 1:
-            reader.existing_camera_id = next(iter(cams))
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = num_threads
     extraction.use_gpu = False
@@ -161,15 +158,26 @@ def ensure_features(
     extraction.sift.max_num_features = max_num_features
     extraction.sift.first_octave = first_octave
     logger.info("extracting SIFT for %d image(s) (%d already done)", len(todo), len(good) - len(todo))
-    pycolmap.extract_features(
-        str(db_path),
-        str(image_path),
-        image_names=todo,
-        camera_mode=_CAMERA_MODES[camera_mode],
-        reader_options=reader,
-        extraction_options=extraction,
-        device=pycolmap.Device.cpu,
-    )
+    batches = [todo] if on_progress is None else [todo[i:i + batch_size] for i in range(0, len(todo), batch_size)]
+    for k, names_k in enumerate(batches):
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = camera_model
+        if camera_mode == "single":
+            # Join the camera already used by the database's images instead of creating a new one.
+            cams = {r.camera_id for r in read_images(db_path).values()} if db_path.exists() else set()
+            if len(cams) == 1:
+                reader.existing_camera_id = next(iter(cams))
+        pycolmap.extract_features(
+            str(db_path),
+            str(image_path),
+            image_names=names_k,
+            camera_mode=_CAMERA_MODES[camera_mode],
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
+        if on_progress is not None:
+            on_progress(sum(len(b) for b in batches[:k + 1]), len(todo))
     done = _names_with_features(db_path)
     for name in todo:
         if name not in done:

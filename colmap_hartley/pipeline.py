@@ -66,22 +66,27 @@ class PairData:
 # ------------------------------------------------------------------------------------- 1. prepare
 
 
+MARKER_NAME = ".colmap-hartley"
+
+
 def _prepare_output(output: Path, overwrite: bool) -> None:
-    """Refuse to write into a folder with content that is not an earlier run's."""
+    """Refuse to write into a folder with content that is not an earlier (or interrupted) run's."""
     if output.exists() and not output.is_dir():
         raise InitError(f"output {output} exists and is not a folder")
     if output.exists() and any(output.iterdir()):
-        ours = (output / REPORT_NAME).exists()
+        ours = (output / MARKER_NAME).exists() or (output / REPORT_NAME).exists()
         if not (ours or overwrite):
             raise InitError(f"output folder {output} is not empty and holds no earlier colmap-hartley run; "
                             "choose another --output or pass --overwrite")
-        for name in ("init", "sparse"):
-            if (output / name).exists():
-                shutil.rmtree(output / name)
+        for child in output.iterdir():  # only what a run writes
+            if child.is_dir() and (child.name in ("init", "sparse") or child.name.startswith("sparse-try")):
+                shutil.rmtree(child)
     output.mkdir(parents=True, exist_ok=True)
+    (output / MARKER_NAME).write_text("written by colmap-hartley init; its outputs here may be replaced\n")
 
 
-def prepare_database(db_path: Path, image_path: Path | None, options: InitOptions) -> Path | None:
+def prepare_database(db_path: Path, image_path: Path | None, options: InitOptions,
+                     progress: bool = False) -> Path | None:
     """Check (or create) the database, back it up, and compute what is missing. Returns the backup."""
     backup = None
     if db_path.exists():
@@ -99,10 +104,20 @@ def prepare_database(db_path: Path, image_path: Path | None, options: InitOption
         if not features.list_images(image_path):
             raise InitError(f"no images in {image_path} (looked for JPEG, PNG, TIFF ... files)")
         fo = options.features
-        skipped = features.ensure_features(
-            db_path, image_path, camera_mode=fo.camera_mode, camera_model=fo.camera_model,
-            max_num_features=fo.max_num_features, first_octave=fo.first_octave,
-            max_image_size=fo.max_image_size, num_threads=options.num_threads)
+        bar = tqdm(desc="features", unit="image", disable=not progress)
+
+        def advance(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        try:
+            skipped = features.ensure_features(
+                db_path, image_path, camera_mode=fo.camera_mode, camera_model=fo.camera_model,
+                max_num_features=fo.max_num_features, first_octave=fo.first_octave,
+                max_image_size=fo.max_image_size, num_threads=options.num_threads,
+                on_progress=advance if progress else None)
+        finally:
+            bar.close()
         for name in skipped:
             logger.warning("skipped unreadable image %s", name)
         mo = options.matching
@@ -222,7 +237,7 @@ def init(db_path: str | Path, *, image_path: str | Path | None = None, output: s
     t_start = time.perf_counter()
     _prepare_output(output, overwrite)
     with timings.stage("prepare"):
-        backup = prepare_database(db_path, image_path, options)
+        backup = prepare_database(db_path, image_path, options, progress)
         images = database.read_images(db_path)
         if not images:
             raise InitError(f"database {db_path} holds no images; pass --image_path to import them")
@@ -247,8 +262,10 @@ def init(db_path: str | Path, *, image_path: str | Path | None = None, output: s
     with timings.stage("seed"):
         seed, evaluated = choose_seed(pairs, calib, images_in, options)
     if seed is None:
-        raise InitError("no pair is fit to start the reconstruction: "
-                        + "; ".join(f"{c.name1}/{c.name2}: {c.verdict}" for c in evaluated[:5]))
+        why = "; ".join(f"{c.name1}/{c.name2}: {c.verdict}" for c in evaluated[:3]) or "no pair"
+        if len(images) == 2:
+            raise InitError(f"the two images give no usable relative pose ({why})")
+        logger.warning("no pair is fit to seed the model (%s); COLMAP chooses its own initial pair", why)
     with timings.stage("write"):
         # Groups of several images share one database camera, so that mapping keeps one focal.
         for group in calib.groups:
@@ -260,19 +277,21 @@ def init(db_path: str | Path, *, image_path: str | Path | None = None, output: s
         skipped = database.write_focal_lengths(db_path, focals, set_prior=False)
         if skipped:
             logger.info("cameras with a user prior were kept: %s", skipped)
-        well_conditioned = min(
-            (e.conditioning for e in calib.pairs if {e.name1, e.name2} == {seed.name1, seed.name2}),
-            default=0.0) >= options.initial_pair.refine_focal_min_conditioning
-        rec = mapping.build_two_view_reconstruction(
-            db_path, seed.name1, seed.name2, seed_focal(calib, images_in, seed.name1),
-            seed_focal(calib, images_in, seed.name2),
-            seed.R, seed.t, seed.points3D, seed.idx1, seed.idx2,
-            refine_focal=well_conditioned and len(images) == 2, num_threads=options.num_threads)
-        mapping.write_reconstruction(rec, output / "init")
+        rec = None
+        if seed is not None:
+            well_conditioned = min(
+                (e.conditioning for e in calib.pairs if {e.name1, e.name2} == {seed.name1, seed.name2}),
+                default=0.0) >= options.initial_pair.refine_focal_min_conditioning
+            rec = mapping.build_two_view_reconstruction(
+                db_path, seed.name1, seed.name2, seed_focal(calib, images_in, seed.name1),
+                seed_focal(calib, images_in, seed.name2),
+                seed.R, seed.t, seed.points3D, seed.idx1, seed.idx2,
+                refine_focal=well_conditioned and len(images) == 2, num_threads=options.num_threads)
+            mapping.write_reconstruction(rec, output / "init")
     with timings.stage("map"):
         models = run_mapping(db_path, image_path, output, rec, images, options, progress)
     with timings.stage("export"):
-        report = build_report(db_path, backup, output, images, calib, pairs, seed, models, options)
+        report = build_report(db_path, backup, output, images, calib, pairs, seed, evaluated, models, options)
         best = max(models.items(), key=lambda kv: kv[1].num_reg_images(), default=None)
         if best is not None:
             report["export"] = export_model(best[1], output, options)
@@ -326,9 +345,11 @@ def run_mapping(db_path: Path, image_path: Path | None, output: Path, init_rec, 
     # Our seed first. When images are left out: the same with points triangulated from smaller
     # angles (forward motion: lund 15/29 -> 29/29), then COLMAP choosing its own seed from our
     # calibration (sacre_coeur: 9/10 -> 10/10). The most complete model wins.
-    attempts = [("seed", mo.min_tri_angle, True)]
-    if mo.relaxed_tri_angle < mo.min_tri_angle:
-        attempts.append(("seed, small angles", mo.relaxed_tri_angle, True))
+    attempts = []
+    if init_rec is not None:
+        attempts.append(("seed", mo.min_tri_angle, True))
+        if mo.relaxed_tri_angle < mo.min_tri_angle:
+            attempts.append(("seed, small angles", mo.relaxed_tri_angle, True))
     attempts.append(("COLMAP's seed", mo.min_tri_angle, False))
     models, best_dir = {}, None
     for i, (name, tri, own) in enumerate(attempts):
@@ -361,7 +382,7 @@ def export_model(rec, output: Path, options: InitOptions) -> dict:
     return out
 
 
-def build_report(db_path, backup, output, images, calib, pairs, seed, models, options) -> dict:
+def build_report(db_path, backup, output, images, calib, pairs, seed, evaluated, models, options) -> dict:
     summaries = {i: mapping.model_summary(rec) for i, rec in models.items()}
     final = {}
     for i in sorted(summaries, key=lambda k: -summaries[k]["num_reg_images"]):
@@ -386,11 +407,14 @@ def build_report(db_path, backup, output, images, calib, pairs, seed, models, op
         "images": per_image,
         "pairs": [_pair_report(e, stats.get((e.name1, e.name2), {})) for e in calib.pairs],
         "camera_sharing": calib.sharing, "camera_groups": [g for g in calib.groups if len(g) > 1],
-        "initial_pair": {"image1": seed.name1, "image2": seed.name2, "points": len(seed.points3D),
-                         "median_triangulation_angle_deg": round(seed.median_angle_deg, 3),
-                         "homography_ratio": round(seed.homography_ratio, 3),
-                         "why": "most triangulated points x angle among pairs with known focal lengths, "
-                                "a useful angle and no dominant homography"},
+        "initial_pair": None if seed is None else {
+            "image1": seed.name1, "image2": seed.name2, "points": len(seed.points3D),
+            "median_triangulation_angle_deg": round(seed.median_angle_deg, 3),
+            "homography_ratio": round(seed.homography_ratio, 3),
+            "why": "the best score (points x angle^2 x (1 - homography ratio), halved for each unknown "
+                   "focal) among the pairs with the most inliers"},
+        "initial_pair_candidates": [{"image1": c.name1, "image2": c.name2, "verdict": c.verdict,
+                                     "score": round(c.score, 3)} for c in evaluated[:10]],
         "models": {str(i): {k: v for k, v in s.items() if k != "images"} for i, s in summaries.items()},
         "registered_images": 0 if best is None else best["num_reg_images"],
         "num_images": len(images),

@@ -10,49 +10,7 @@ import pytest
 
 from colmap_hartley import database as dbm
 from colmap_hartley import mapping
-
-
-def make_scene(tmp_path: Path, *, num_images: int = 5, num_points: int = 200, seed: int = 1,
-               tilt_deg: float = 4.0, noise_px: float = 0.0,
-               focal: float | None = None) -> tuple[Path, pycolmap.Reconstruction]:
-    """A synthetic database whose keypoints are exact projections of a known scene.
-
-    ``synthesize_dataset`` puts every camera on a sphere looking exactly at the origin (the
-    degenerate configuration for focal-from-F), and all with one focal. Here each camera gets
-    its own focal (0.8-1.3 x 1280 px, or ``focal`` for all) and is rotated by ``tilt_deg`` about its centre, and the
-    database keypoints of triangulated points are re-projected (keypoint indices, matches and
-    two-view geometries stay valid). The database cameras keep the 1280 px guess.
-    Returns (database path, ground-truth reconstruction with the database's ids).
-    """
-    pycolmap.set_random_seed(seed)
-    options = pycolmap.SyntheticDatasetOptions(
-        num_rigs=num_images, num_cameras_per_rig=1, num_frames_per_rig=1, num_points3D=num_points,
-        camera_model_id=pycolmap.CameraModelId.SIMPLE_RADIAL, camera_params=[1280.0, 512.0, 384.0, 0.0],
-    )
-    db_path = tmp_path / "scene.db"
-    rng = np.random.default_rng(seed)
-    with pycolmap.Database.open(str(db_path)) as db:
-        truth = pycolmap.synthesize_dataset(options, db)
-        for cam_id in sorted(truth.cameras):
-            truth.cameras[cam_id].focal_length = focal or 1280.0 * rng.uniform(0.8, 1.3)
-        for frame_id in sorted(truth.frames):
-            frame = truth.frames[frame_id]
-            axis = rng.normal(size=3)
-            axis *= np.deg2rad(tilt_deg) / np.linalg.norm(axis)
-            frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(axis), np.zeros(3)) * frame.rig_from_world
-        for image_id in sorted(truth.images):
-            image = truth.images[image_id]
-            camera = truth.cameras[image.camera_id]
-            kp = db.read_keypoints(image_id)
-            for j, p2 in enumerate(image.points2D):
-                if p2.has_point3D():
-                    xy = camera.img_from_cam(image.cam_from_world() * truth.points3D[p2.point3D_id].xyz)
-                    xy = xy + rng.normal(scale=noise_px, size=2) if noise_px else xy
-                    kp[j, :2] = xy
-                    p2.xy = xy
-            db.update_keypoints(image_id, kp)
-    (tmp_path / "images").mkdir()
-    return db_path, truth
+from conftest import make_scene
 
 
 def two_view_input(truth: pycolmap.Reconstruction, name1: str, name2: str):

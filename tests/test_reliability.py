@@ -1,0 +1,221 @@
+"""Bad input, the user's database, interrupts, degenerate geometry."""
+
+import hashlib
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_hartley import cli, database, pipeline
+from colmap_hartley.options import load_options
+from conftest import REPO, make_scene
+
+
+def fast_options(**over):
+    return load_options(None, {"export": {"render": False}, **over})
+
+
+def run_cli(*args) -> int:
+    return cli.main(["init", *map(str, args), "--quiet"])
+
+
+def integrity(db) -> str:
+    with sqlite3.connect(db) as conn:
+        return conn.execute("PRAGMA integrity_check").fetchone()[0]
+
+
+def table_digest(db, table: str) -> str:
+    with sqlite3.connect(db) as conn:
+        rows = conn.execute(f"SELECT * FROM {table} ORDER BY 1, 2").fetchall()
+    return hashlib.sha256(repr(rows).encode()).hexdigest()
+
+
+def copy_images(scene, dest, names=None):
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in names or sorted(scene.cameras):
+        shutil.copy(scene.image_dir / name, dest / name)
+    return dest
+
+
+# ------------------------------------------------------------------------------------ bad input
+
+
+def case_missing_folder(tmp_path, scene):
+    return ["--db", tmp_path / "nowhere" / "x.db", "--image_path", copy_images(scene, tmp_path / "im")], "folder"
+
+
+def case_sqlite_not_colmap(tmp_path, scene):
+    db = tmp_path / "other.db"
+    with sqlite3.connect(db) as conn:
+        conn.execute("CREATE TABLE t (x)")
+    return ["--db", db], "not a COLMAP database"
+
+
+def case_old_schema(tmp_path, scene):
+    db = tmp_path / "old.db"
+    with sqlite3.connect(db) as conn:
+        for t in ("cameras", "images", "keypoints", "descriptors", "matches", "two_view_geometries"):
+            conn.execute(f"CREATE TABLE {t} (x)")
+    return ["--db", db], "older schema"
+
+
+def case_no_images(tmp_path, scene):
+    db = tmp_path / "empty.db"
+    pycolmap.Database.open(str(db)).close()
+    return ["--db", db], "holds no images"
+
+
+def case_one_image(tmp_path, scene):
+    return ["--db", tmp_path / "one.db", "--image_path", copy_images(scene, tmp_path / "im", ["view_00.png"])], \
+        "one image only"
+
+
+def case_no_keypoints(tmp_path, scene):
+    db = tmp_path / "imported.db"
+    pycolmap.Database.open(str(db)).close()
+    pycolmap.import_images(str(db), str(scene.image_dir))
+    return ["--db", db], "no keypoints"
+
+
+def case_no_verified_pairs(tmp_path, scene):
+    rng = np.random.default_rng(0)
+    im = tmp_path / "noise"
+    im.mkdir()
+    for k in range(2):  # unrelated textures: keypoints, but no geometry between them
+        cv2.imwrite(str(im / f"n{k}.png"), cv2.GaussianBlur(rng.integers(0, 255, (480, 640), np.uint8), (0, 0), 1.5))
+    return ["--db", tmp_path / "n.db", "--image_path", im], "no verified image pairs"
+
+
+def case_nothing_readable(tmp_path, scene):
+    im = tmp_path / "texts"
+    im.mkdir()
+    (im / "readme.txt").write_text("no pictures here")
+    return ["--db", tmp_path / "t.db", "--image_path", im], "no images in"
+
+
+@pytest.mark.parametrize("case", [case_missing_folder, case_sqlite_not_colmap, case_old_schema, case_no_images,
+                                  case_one_image, case_no_keypoints, case_no_verified_pairs,
+                                  case_nothing_readable])
+def test_bad_input_gets_one_line_and_exit_1(demo_scene, tmp_path, capsys, case):
+    args, message = case(tmp_path, demo_scene)
+    code = run_cli(*args, "--output", tmp_path / "out")
+    err = capsys.readouterr().err
+    assert code == 1, err
+    lines = [line for line in err.strip().splitlines() if line.startswith("colmap-hartley")]
+    assert len(lines) == 1 and message in lines[0], err
+    assert "Traceback" not in err
+
+
+def test_verbose_shows_the_traceback(tmp_path):
+    db = tmp_path / "x.db"
+    db.write_text("not a database")
+    with pytest.raises(database.DatabaseError):
+        cli.main(["init", "--db", str(db), "--verbose"])
+
+
+def test_corrupt_images_are_skipped_with_a_warning(demo_scene, tmp_path, caplog):
+    images = copy_images(demo_scene, tmp_path / "images")
+    (images / "garbage.jpg").write_bytes(os.urandom(5000))
+    ok, jpeg = cv2.imencode(".jpg", cv2.imread(str(images / "view_00.png")))
+    (images / "cut.jpg").write_bytes(jpeg.tobytes()[: len(jpeg) // 2])
+    report = pipeline.init(tmp_path / "db.db", image_path=images, output=tmp_path / "out",
+                           options=fast_options(), progress=False)
+    assert report["registered_images"] == 6
+    assert "cut.jpg" in caplog.text and "garbage.jpg" in caplog.text
+
+
+# --------------------------------------------------------------------------------- the database
+
+
+def test_backup_before_writing_and_only_cameras_change(demo_scene, tmp_path):
+    db = tmp_path / "db.db"
+    pipeline.init(db, image_path=demo_scene.image_dir, output=tmp_path / "a", options=fast_options(),
+                  progress=False)
+    before = {t: table_digest(db, t) for t in ("keypoints", "descriptors", "matches", "two_view_geometries")}
+    cams_before = table_digest(db, "cameras")
+    report = pipeline.init(db, output=tmp_path / "b", options=fast_options(), progress=False)
+    backup = tmp_path / "db.db.hartley-backup"
+    assert report["backup"] == str(backup) and backup.exists() and integrity(backup) == "ok"
+    for t, digest in before.items():
+        assert table_digest(db, t) == digest, f"{t} was modified"
+    assert table_digest(db, "cameras") == cams_before  # a rerun writes the same values
+
+
+def test_user_prior_focal_is_respected(demo_scene, tmp_path):
+    db = tmp_path / "db.db"
+    pipeline.init(db, image_path=demo_scene.image_dir, output=tmp_path / "a", options=fast_options(),
+                  progress=False)
+    rec = database.read_images(db)["view_02.png"]
+    params = np.array(rec.params)
+    params[0] = 700.0  # the user's own value, flagged as a prior
+    with sqlite3.connect(db) as conn:
+        conn.execute("UPDATE cameras SET params = ?, prior_focal_length = 1 WHERE camera_id = ?",
+                     (params.astype(np.float64).tobytes(), rec.camera_id))
+    report = pipeline.init(db, output=tmp_path / "b", options=fast_options(), progress=False)
+    assert report["images"]["view_02.png"]["focal_status"] == "prior"
+    assert database.focal_length(database.read_images(db)["view_02.png"]) == 700.0
+
+
+@pytest.mark.parametrize("sig, delay", [(signal.SIGINT, 1.5), (signal.SIGTERM, 3.0), (signal.SIGINT, 6.0),
+                                        (signal.SIGKILL, 4.0)])
+def test_interrupt_leaves_the_database_sound(demo_scene, tmp_path, sig, delay):
+    db, images = tmp_path / "db.db", copy_images(demo_scene, tmp_path / "images")
+    cmd = [sys.executable, "-m", "colmap_hartley.cli", "init", "--db", str(db), "--image_path", str(images),
+           "--output", str(tmp_path / "out"), "--quiet", "--no_render"]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    time.sleep(delay)
+    proc.send_signal(sig)
+    try:
+        _, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    if proc.returncode != 0:  # it may have finished first
+        expected = -signal.SIGKILL if sig == signal.SIGKILL else 130
+        assert proc.returncode == expected, err.decode()[-2000:]
+    if db.exists():
+        assert integrity(db) == "ok"
+    # The run can be resumed to completion.
+    again = subprocess.run(cmd, env=env, capture_output=True, timeout=300)
+    assert again.returncode == 0, again.stderr.decode()[-2000:]
+    assert integrity(db) == "ok"
+
+
+# ---------------------------------------------------------------------------- degenerate geometry
+
+
+@pytest.mark.parametrize("kind, tilt", [("general", 0.0), ("pure_rotation", 4.0), ("planar", 4.0)])
+def test_degenerate_geometry_completes_and_claims_no_focal(tmp_path, kind, tilt):
+    """Axes meeting (tilt 0: every camera looks at the origin), pure rotation, a plane."""
+    db, _ = make_scene(tmp_path, kind=kind, tilt_deg=tilt, noise_px=0.5, num_images=6)
+    report = pipeline.init(db, output=tmp_path / "out", options=fast_options(), progress=False)
+    assert report["registered_images"] >= 2
+    assert report["pairs"] and all(p["status"] != "ok" for p in report["pairs"])
+    assert any("degenerate" in p["status"] or "ill-conditioned" in p["status"] for p in report["pairs"])
+    for im in report["images"].values():
+        assert im["focal_init"] is None and im["focal_status"].startswith("unidentifiable")
+    assert integrity(db) == "ok"
+
+
+def test_cli_exit_2_when_no_focal_is_recovered(tmp_path, capsys):
+    db, _ = make_scene(tmp_path, kind="planar", noise_px=0.5, num_images=6)
+    code = run_cli("--db", db, "--output", tmp_path / "out", "--no_render")
+    assert code == 2
+    assert "no focal length could be recovered" in capsys.readouterr().err
+
+
+def test_general_synthetic_scene_recovers_focal_lengths(tmp_path):
+    db, truth = make_scene(tmp_path, noise_px=0.5, num_images=6)
+    report = pipeline.init(db, output=tmp_path / "out", options=fast_options(), progress=False)
+    true = {im.name: truth.cameras[im.camera_id].focal_length for im in truth.images.values()}
+    errs = [abs(im["focal_init"] / true[n] - 1) for n, im in report["images"].items()]
+    assert report["registered_images"] == 6 and max(errs) < 0.03
