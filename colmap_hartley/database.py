@@ -31,6 +31,7 @@ import logging
 import math
 import os
 import sqlite3
+from contextlib import contextmanager
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -449,6 +450,29 @@ def _encode_params(model: str, params: np.ndarray, focal: float) -> bytes:
     return new.tobytes()
 
 
+@contextmanager
+def _write_transaction(p: Path, timeout: float):
+    """One write transaction: ``BEGIN IMMEDIATE`` (the write lock now, not at the first UPDATE),
+    ``COMMIT`` at the end, ``ROLLBACK`` on any exception including KeyboardInterrupt."""
+    # isolation_level=None: no implicit transactions; we issue BEGIN/COMMIT/ROLLBACK ourselves.
+    conn = sqlite3.connect(p, timeout=timeout, isolation_level=None)
+    try:
+        try:
+            conn.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as exc:
+            raise DatabaseError(
+                f"cannot lock database {p} for writing: {exc} (close COLMAP/other writers and retry)"
+            ) from exc
+        try:
+            yield conn
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+    finally:
+        conn.close()
+
+
 def write_focal_lengths(
     db_path: str | os.PathLike[str],
     focals: Mapping[int, float],
@@ -478,39 +502,24 @@ def write_focal_lengths(
         if not (isinstance(f, (int, float, np.floating, np.integer)) and math.isfinite(f) and f > 0):
             raise ValueError(f"focal length for camera {cam_id} must be a finite positive number, got {f!r}")
     skipped: list[int] = []
-    # isolation_level=None: no implicit transactions; we issue BEGIN/COMMIT/ROLLBACK ourselves.
-    conn = sqlite3.connect(p, timeout=timeout, isolation_level=None)
-    try:
-        try:
-            conn.execute("BEGIN IMMEDIATE")  # take the write lock now, not at the first UPDATE
-        except sqlite3.OperationalError as exc:
-            raise DatabaseError(
-                f"cannot lock database {p} for writing: {exc} (close COLMAP/other writers and retry)"
-            ) from exc
-        try:
-            for cam_id in sorted(int(c) for c in focals):
-                f = float(focals[cam_id])
-                row = conn.execute(
-                    "SELECT model, params, prior_focal_length FROM cameras WHERE camera_id = ?", (cam_id,)
-                ).fetchone()
-                if row is None:
-                    raise DatabaseError(f"camera id {cam_id} is not in database {p} (stale camera ids?)")
-                model_id, params_blob, prior = row
-                if prior and not overwrite_priors:
-                    skipped.append(cam_id)
-                    continue
-                model = _model_name(model_id)
-                blob = _encode_params(model, np.frombuffer(params_blob or b"", dtype="<f8"), f)
-                conn.execute(
-                    "UPDATE cameras SET params = ?, prior_focal_length = ? WHERE camera_id = ?",
-                    (blob, 1 if (set_prior or prior) else 0, cam_id),
-                )
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
-    finally:
-        conn.close()
+    with _write_transaction(p, timeout) as conn:
+        for cam_id in sorted(int(c) for c in focals):
+            f = float(focals[cam_id])
+            row = conn.execute(
+                "SELECT model, params, prior_focal_length FROM cameras WHERE camera_id = ?", (cam_id,)
+            ).fetchone()
+            if row is None:
+                raise DatabaseError(f"camera id {cam_id} is not in database {p} (stale camera ids?)")
+            model_id, params_blob, prior = row
+            if prior and not overwrite_priors:
+                skipped.append(cam_id)
+                continue
+            model = _model_name(model_id)
+            blob = _encode_params(model, np.frombuffer(params_blob or b"", dtype="<f8"), f)
+            conn.execute(
+                "UPDATE cameras SET params = ?, prior_focal_length = ? WHERE camera_id = ?",
+                (blob, 1 if (set_prior or prior) else 0, cam_id),
+            )
     if skipped:
         logger.info("kept the user's prior focal length of camera(s) %s", skipped)
     logger.info("wrote %d focal length(s) to %s", len(focals) - len(skipped), p)
@@ -549,87 +558,73 @@ def share_camera(
     if focal is not None and not (math.isfinite(focal) and focal > 0):
         raise ValueError(f"focal length must be a finite positive number, got {focal!r}")
     camera_sensor = int(pycolmap.SensorType.CAMERA.value)
-    conn = sqlite3.connect(p, timeout=timeout, isolation_level=None)
-    try:
-        try:
-            conn.execute("BEGIN IMMEDIATE")
-        except sqlite3.OperationalError as exc:
-            raise DatabaseError(
-                f"cannot lock database {p} for writing: {exc} (close COLMAP/other writers and retry)"
-            ) from exc
-        try:
-            rows = []
-            for name in names:
-                row = conn.execute(
-                    "SELECT images.image_id, images.camera_id, cameras.model, cameras.width, cameras.height, "
-                    "cameras.prior_focal_length FROM images JOIN cameras USING (camera_id) WHERE images.name = ?",
-                    (name,),
-                ).fetchone()
-                if row is None:
-                    raise DatabaseError(f"image {name!r} is not in database {p} (re-run feature extraction)")
-                rows.append(row)
-            target = rows[0][1]
-            if len({r[2:5] for r in rows}) != 1:
-                raise DatabaseError(
-                    f"images to share one camera differ in camera model or size in {p} "
-                    "(only images from one physical camera can share it)"
-                )
-            rig = conn.execute(
-                "SELECT rig_id FROM rigs WHERE ref_sensor_id = ? AND ref_sensor_type = ?", (target, camera_sensor)
+    with _write_transaction(p, timeout) as conn:
+        rows = []
+        for name in names:
+            row = conn.execute(
+                "SELECT images.image_id, images.camera_id, cameras.model, cameras.width, cameras.height, "
+                "cameras.prior_focal_length FROM images JOIN cameras USING (camera_id) WHERE images.name = ?",
+                (name,),
             ).fetchone()
-            if rig is None:
-                raise DatabaseError(f"camera {target} has no rig in {p} (open it once with COLMAP 4.x)")
-            (target_rig,) = rig
-            old_cameras = set()
-            for image_id, camera_id, *_ in rows:
-                if camera_id == target:
-                    continue
-                frame = conn.execute(
-                    "SELECT frame_id FROM frame_data WHERE data_id = ? AND sensor_type = ?", (image_id, camera_sensor)
-                ).fetchone()
-                if frame is None:
-                    raise DatabaseError(f"image id {image_id} has no frame in {p} (open it once with COLMAP 4.x)")
-                (n_data,) = conn.execute("SELECT COUNT(*) FROM frame_data WHERE frame_id = ?", frame).fetchone()
-                if n_data != 1:
-                    raise DatabaseError(f"image id {image_id} is part of a multi-sensor frame (rig) in {p}; not shared")
-                conn.execute("UPDATE images SET camera_id = ? WHERE image_id = ?", (target, image_id))
+            if row is None:
+                raise DatabaseError(f"image {name!r} is not in database {p} (re-run feature extraction)")
+            rows.append(row)
+        target = rows[0][1]
+        if len({r[2:5] for r in rows}) != 1:
+            raise DatabaseError(
+                f"images to share one camera differ in camera model or size in {p} "
+                "(only images from one physical camera can share it)"
+            )
+        rig = conn.execute(
+            "SELECT rig_id FROM rigs WHERE ref_sensor_id = ? AND ref_sensor_type = ?", (target, camera_sensor)
+        ).fetchone()
+        if rig is None:
+            raise DatabaseError(f"camera {target} has no rig in {p} (open it once with COLMAP 4.x)")
+        (target_rig,) = rig
+        old_cameras = set()
+        for image_id, camera_id, *_ in rows:
+            if camera_id == target:
+                continue
+            frame = conn.execute(
+                "SELECT frame_id FROM frame_data WHERE data_id = ? AND sensor_type = ?", (image_id, camera_sensor)
+            ).fetchone()
+            if frame is None:
+                raise DatabaseError(f"image id {image_id} has no frame in {p} (open it once with COLMAP 4.x)")
+            (n_data,) = conn.execute("SELECT COUNT(*) FROM frame_data WHERE frame_id = ?", frame).fetchone()
+            if n_data != 1:
+                raise DatabaseError(f"image id {image_id} is part of a multi-sensor frame (rig) in {p}; not shared")
+            conn.execute("UPDATE images SET camera_id = ? WHERE image_id = ?", (target, image_id))
+            conn.execute(
+                "UPDATE frame_data SET sensor_id = ? WHERE data_id = ? AND sensor_type = ?",
+                (target, image_id, camera_sensor),
+            )
+            conn.execute("UPDATE frames SET rig_id = ? WHERE frame_id = ?", (target_rig, frame[0]))
+            old_cameras.add(camera_id)
+        for camera_id in sorted(old_cameras):
+            (still_used,) = conn.execute(
+                "SELECT COUNT(*) FROM images WHERE camera_id = ?", (camera_id,)
+            ).fetchone()
+            if still_used:
+                continue
+            for (rig_id,) in conn.execute(
+                "SELECT rig_id FROM rigs WHERE ref_sensor_id = ? AND ref_sensor_type = ?", (camera_id, camera_sensor)
+            ).fetchall():
+                (frames_left,) = conn.execute("SELECT COUNT(*) FROM frames WHERE rig_id = ?", (rig_id,)).fetchone()
+                (sensors,) = conn.execute("SELECT COUNT(*) FROM rig_sensors WHERE rig_id = ?", (rig_id,)).fetchone()
+                if frames_left == 0 and sensors == 0:
+                    conn.execute("DELETE FROM rigs WHERE rig_id = ?", (rig_id,))
+            conn.execute("DELETE FROM cameras WHERE camera_id = ?", (camera_id,))
+        if focal is not None:
+            model_id, params_blob, prior = conn.execute(
+                "SELECT model, params, prior_focal_length FROM cameras WHERE camera_id = ?", (target,)
+            ).fetchone()
+            if prior:
+                logger.warning("camera %d has a user prior focal length: keeping it, not %.1f", target, focal)
+            else:
+                blob = _encode_params(_model_name(model_id), np.frombuffer(params_blob, dtype="<f8"), float(focal))
                 conn.execute(
-                    "UPDATE frame_data SET sensor_id = ? WHERE data_id = ? AND sensor_type = ?",
-                    (target, image_id, camera_sensor),
+                    "UPDATE cameras SET params = ?, prior_focal_length = ? WHERE camera_id = ?",
+                    (blob, 1 if set_prior else 0, target),
                 )
-                conn.execute("UPDATE frames SET rig_id = ? WHERE frame_id = ?", (target_rig, frame[0]))
-                old_cameras.add(camera_id)
-            for camera_id in sorted(old_cameras):
-                (still_used,) = conn.execute(
-                    "SELECT COUNT(*) FROM images WHERE camera_id = ?", (camera_id,)
-                ).fetchone()
-                if still_used:
-                    continue
-                for (rig_id,) in conn.execute(
-                    "SELECT rig_id FROM rigs WHERE ref_sensor_id = ? AND ref_sensor_type = ?", (camera_id, camera_sensor)
-                ).fetchall():
-                    (frames_left,) = conn.execute("SELECT COUNT(*) FROM frames WHERE rig_id = ?", (rig_id,)).fetchone()
-                    (sensors,) = conn.execute("SELECT COUNT(*) FROM rig_sensors WHERE rig_id = ?", (rig_id,)).fetchone()
-                    if frames_left == 0 and sensors == 0:
-                        conn.execute("DELETE FROM rigs WHERE rig_id = ?", (rig_id,))
-                conn.execute("DELETE FROM cameras WHERE camera_id = ?", (camera_id,))
-            if focal is not None:
-                model_id, params_blob, prior = conn.execute(
-                    "SELECT model, params, prior_focal_length FROM cameras WHERE camera_id = ?", (target,)
-                ).fetchone()
-                if prior:
-                    logger.warning("camera %d has a user prior focal length: keeping it, not %.1f", target, focal)
-                else:
-                    blob = _encode_params(_model_name(model_id), np.frombuffer(params_blob, dtype="<f8"), float(focal))
-                    conn.execute(
-                        "UPDATE cameras SET params = ?, prior_focal_length = ? WHERE camera_id = ?",
-                        (blob, 1 if set_prior else 0, target),
-                    )
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
-    finally:
-        conn.close()
     logger.info("%d image(s) now share camera %d (%d camera(s) removed)", len(names), target, len(old_cameras))
     return int(target)

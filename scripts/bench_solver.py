@@ -145,14 +145,16 @@ def throughput(seed: int, sizes: list[int]) -> list[str]:
     rows.append(("poselib.focals_from_fundamental, Python loop", n_pl, s, *check(out_pl[:, 0], out_pl[:, 1], n_pl)))
 
     for n in sizes:
-        res = {}
+        for refine in (True, False):
+            res = {}
 
-        def run_batch():
-            res["r"] = focal_lengths_batch(F[:n], pp1[:n], pp2[:n])
+            def run_batch():
+                res["r"] = focal_lengths_batch(F[:n], pp1[:n], pp2[:n], refine=refine)
 
-        s = best_time(run_batch, 3 if n <= 300_000 else 2)
-        f1, f2, status, _ = res["r"]
-        rows.append((f"hartley.focal_lengths_batch, N={n:.0e}", n, s, *check(f1, f2, n)))
+            s = best_time(run_batch, 3 if n <= 300_000 else 2)
+            f1, f2, status, _ = res["r"]
+            label = "with the refinement pass on Q'" if refine else "one pass (refine=False)"
+            rows.append((f"hartley.focal_lengths_batch {label}, N={n:.0e}", n, s, *check(f1, f2, n)))
     for n in sorted({sizes[0], nmax}):
         for rank2 in (False, True):
             res = {}
