@@ -143,6 +143,7 @@ class ImageFocal:
     status: str  # "ok", "prior", "shared", or why not
     num_pairs: int  # usable pairs behind the estimate
     group: int = -1  # camera group index in Calibration.groups
+    sigma_noise: float = np.inf  # the part of `sigma` due to match noise (principal point known)
 
 
 @dataclass
@@ -277,10 +278,11 @@ def _principal_point_jacobian(F, pp1, pp2, f1, f2, step: float = 0.5) -> np.ndar
 @dataclass
 class GroupFit:
     focal: dict[int, float]  # group -> focal (pixels), for the groups the pairs identify
-    sigma: dict[int, float]  # group -> std of log f
+    sigma: dict[int, float]  # group -> std of log f: match noise and principal point
     chi2: float  # robust chi-square of the fit
     dof: int
     weights: np.ndarray  # IRLS weight of each usable pair
+    sigma_noise: dict[int, float] = field(default_factory=dict)  # match noise alone
 
 
 def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: dict[int, float],
@@ -337,6 +339,7 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     chi2 = float(np.sum(w * d2))
     Hinv = np.linalg.pinv(H)
     cov_theta = Hinv * max(1.0, chi2 / dof)  # scatter beyond the bootstraps widens it
+    sig_noise = np.sqrt(np.maximum(np.diag(cov_theta), 0.0))
     if pp_sigma_px:
         # theta = H^-1 sum_p A_p^T w_p S_p^-1 (meas_p - c_p), linear in each pair's measurement,
         # whose derivative by the principal point of image `name` is the pair's Jacobian block.
@@ -354,7 +357,8 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
             cov_theta += d @ d.T
     sig = np.sqrt(np.maximum(np.diag(cov_theta), 0.0))
     return GroupFit({g: float(np.exp(theta[i])) for g, i in index.items()},
-                    {g: float(sig[i]) for g, i in index.items()}, chi2, dof, w)
+                    {g: float(sig[i]) for g, i in index.items()}, chi2, dof, w,
+                    {g: float(sig_noise[i]) for g, i in index.items()})
 
 
 def _initial_groups(images: dict[str, ImageInput]) -> list[list[str]]:
@@ -533,7 +537,7 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
                 status = "ok" if k else "shared"  # "shared": known only through its camera group
                 if fit.sigma[g] > options.max_pair_sigma:
                     status = f"weak: uncertain by {fit.sigma[g]:.0%} (near-degenerate pairs, principal point)"
-                out[n] = ImageFocal(n, fit.focal[g], fit.sigma[g], status, k, g)
+                out[n] = ImageFocal(n, fit.focal[g], fit.sigma[g], status, k, g, fit.sigma_noise[g])
             elif g in unidentified_shared:
                 out[n] = ImageFocal(n, None, np.inf, "unidentifiable: degenerate or ill-conditioned pairs; "
                                     "one camera assumed, focal left to bundle adjustment", 0, g)

@@ -13,7 +13,7 @@ import pytest
 from colmap_hartley import database, features, pipeline
 from colmap_hartley.options import load_options
 
-from conftest import dataset, true_focals
+from conftest import REPO, dataset, true_focals
 
 pytestmark = pytest.mark.slow
 
@@ -105,3 +105,53 @@ def test_temple_ring_completes_and_reports_degenerate_pairs(matched, tmp_path):
         assert im["focal_status"] != "ok"
     with sqlite3.connect(db) as conn:
         assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+
+
+def _rotation_error_deg(R_est, R_true):
+    return float(np.degrees(np.arccos(np.clip((np.trace(R_est.T @ R_true) - 1) / 2, -1, 1))))
+
+
+@pytest.mark.parametrize("name", ["fountain_p11-s0.5", "fountain_p11-s0.5-zoom"])
+def test_two_image_subsets(tmp_path, name):
+    """Every adjacent pair on its own (COLMAP 4.2.1 returns no model for any of them): a model
+    always; with good conditioning the focal lengths and rotation are right, or at least honestly
+    uncertain; where the optical axes nearly meet, no confident focal."""
+    import json
+
+    import pycolmap
+
+    path = dataset(name)
+    gt = json.loads((path / "gt.json").read_text())["images"]
+    names = sorted(gt)
+    checked = 0
+    for a, b in zip(names, names[1:]):
+        images = tmp_path / f"{a}-{b}" / "images"
+        images.mkdir(parents=True)
+        for n in (a, b):
+            shutil.copy(path / "images" / n, images / n)
+        report = pipeline.init(images.parent / "db.db", image_path=images, output=images.parent / "out",
+                               options=load_options(REPO / "configs" / "few-images.toml",
+                                                    {"export": {"render": False}}),
+                               progress=False)
+        assert report["registered_images"] == 2, (a, b)
+        pair = report["pairs"][0]
+        ims = report["images"]
+        if pair["conditioning"] < 0.02:
+            assert all(ims[n]["focal_status"] != "ok" for n in (a, b)), (a, b, pair)
+            continue
+        if pair["status"] != "ok":  # good conditioning: above the solver's threshold, stable
+            continue
+        rec = pycolmap.Reconstruction(str(images.parent / "out" / "sparse" / "0"))
+        by = {im.name: im for im in rec.images.values()}
+        R_est = by[b].cam_from_world().rotation.matrix() @ by[a].cam_from_world().rotation.matrix().T
+        R_true = np.array(gt[b]["R"]) @ np.array(gt[a]["R"]).T
+        assert _rotation_error_deg(R_est, R_true) < 1.0, (a, b)
+        for n in (a, b):
+            err = abs(ims[n]["focal_init"] / gt[n]["K"][0][0] - 1)
+            # Within 2 %, or within the honest uncertainty (the zoom moves the principal point
+            # off the centre by up to 30 px, which two views cannot tell).
+            assert err <= 0.02 or err <= 2 * ims[n]["focal_sigma"], (a, b, n, err, ims[n])
+            if name == "fountain_p11-s0.5":
+                assert err <= 0.02, (a, b, n, err)
+        checked += 1
+    assert checked >= 3
