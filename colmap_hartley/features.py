@@ -68,6 +68,18 @@ def list_images(image_path: str | os.PathLike[str]) -> list[str]:
     return sorted(names)
 
 
+def typical_max_side(image_path: str | os.PathLike[str], sample: int = 5) -> int | None:
+    """The median longer side (pixels) of up to `sample` images of the folder (None if none reads)."""
+    import cv2
+
+    sides = []
+    for name in list_images(image_path)[:sample]:
+        im = cv2.imread(str(Path(image_path) / name), cv2.IMREAD_UNCHANGED)
+        if im is not None:
+            sides.append(max(im.shape[:2]))
+    return int(sorted(sides)[len(sides) // 2]) if sides else None
+
+
 def is_truncated_jpeg(path: str | os.PathLike[str]) -> bool:
     """True if ``path`` is a JPEG whose main image has no end-of-image marker (cut off).
 

@@ -22,10 +22,15 @@ class FeatureOptions:
     # One camera per image: photos of unknown origin may all differ. "single" shares one.
     camera_mode: Literal["per_image", "single"] = "per_image"
     camera_model: str = "SIMPLE_RADIAL"
-    # COLMAP's default (-1) upsamples the image first: ~5x slower for ~3x the keypoints, which a
-    # pair's F does not need (measured on fountain_p11: 0.45 s against 2.6 s per 1536x1024 image).
-    first_octave: int = 0
-    max_num_features: int = 8192
+    # COLMAP's default (-1) upsamples the image first: ~4x slower for ~2.6x the keypoints, which
+    # a pair's F does not need on large images (fountain_p11, 1536x1024: same focal accuracy at 0.29
+    # of plain COLMAP's time) but small ones do (temple_ring, 640x480: 8/16 registered at 0, 16/16
+    # at -1). "auto": -1 when the images' longer side is at most `upsample_max_side`, else 0.
+    first_octave: int | Literal["auto"] = "auto"
+    upsample_max_side: int = 1024
+    # At first_octave 0 a 1536x1024 image gives ~4.7k keypoints, under the cap either way; the
+    # cap bounds matching (quadratic in the count) on larger images.
+    max_num_features: int = 4096
     max_image_size: int = 3200
 
 
@@ -118,7 +123,8 @@ def _apply(obj, table: dict, where: str):
             if isinstance(current, tuple) and isinstance(value, list):
                 value = tuple(value)
             if isinstance(current, bool) != isinstance(value, bool) or (
-                    isinstance(current, (int, float)) and not isinstance(value, (int, float))):
+                    isinstance(current, (int, float)) and not isinstance(value, (int, float))
+                    and not (key == "first_octave" and value == "auto")):
                 raise ConfigError(f"{where}.{key}: expected {type(current).__name__}, got {value!r}")
             setattr(obj, key, type(current)(value) if isinstance(current, float) else value)
 

@@ -85,6 +85,16 @@ def _prepare_output(output: Path, overwrite: bool) -> None:
     (output / MARKER_NAME).write_text("written by colmap-hartley init; its outputs here may be replaced\n")
 
 
+def resolve_first_octave(image_path: Path, fo) -> int:
+    """SIFT's first octave: as configured, or for "auto" by the images' size."""
+    if fo.first_octave != "auto":
+        return int(fo.first_octave)
+    side = features.typical_max_side(image_path)
+    octave = -1 if side is not None and side <= fo.upsample_max_side else 0
+    logger.info("SIFT first octave %d (images of about %s px)", octave, side)
+    return octave
+
+
 def prepare_database(db_path: Path, image_path: Path | None, options: InitOptions,
                      progress: bool = False) -> Path | None:
     """Check (or create) the database, back it up, and compute what is missing. Returns the backup."""
@@ -104,6 +114,7 @@ def prepare_database(db_path: Path, image_path: Path | None, options: InitOption
         if not features.list_images(image_path):
             raise InitError(f"no images in {image_path} (looked for JPEG, PNG, TIFF ... files)")
         fo = options.features
+        first_octave = resolve_first_octave(image_path, fo)
         bar = tqdm(desc="features", unit="image", disable=not progress)
 
         def advance(done: int, total: int) -> None:
@@ -113,7 +124,7 @@ def prepare_database(db_path: Path, image_path: Path | None, options: InitOption
         try:
             skipped = features.ensure_features(
                 db_path, image_path, camera_mode=fo.camera_mode, camera_model=fo.camera_model,
-                max_num_features=fo.max_num_features, first_octave=fo.first_octave,
+                max_num_features=fo.max_num_features, first_octave=first_octave,
                 max_image_size=fo.max_image_size, num_threads=options.num_threads,
                 on_progress=advance if progress else None)
         finally:

@@ -202,7 +202,9 @@ def test_read_pairs_falls_back_to_raw_matches(syn_db: Path) -> None:
     recs = dbm.read_images(syn_db)
     with pycolmap.Database.open(str(syn_db)) as db:
         p = pairs[0]
-        np.testing.assert_array_equal(p.matches, db.read_matches(recs[p.name1].image_id, recs[p.name2].image_id))
+        theirs = db.read_matches(recs[p.name1].image_id, recs[p.name2].image_id)
+        # Same matches; ours are sorted (RANSAC must not depend on the storage order).
+        np.testing.assert_array_equal(p.matches, theirs[np.lexsort((theirs[:, 1], theirs[:, 0]))])
 
 
 def test_pair_id_round_trip() -> None:

@@ -33,7 +33,8 @@ def matched(tmp_path_factory):
             db = tmp_path_factory.mktemp(name) / "database.db"
             fo = load_options().features
             features.ensure_features(db, path / "images", camera_model=fo.camera_model,
-                                     first_octave=fo.first_octave, max_num_features=fo.max_num_features,
+                                     first_octave=pipeline.resolve_first_octave(path / "images", fo),
+                                     max_num_features=fo.max_num_features,
                                      max_image_size=fo.max_image_size, num_threads=2)
             features.ensure_matches(db, num_threads=2)
             cache[name] = (path, db)
