@@ -170,6 +170,18 @@ def ensure_features(
     extraction.sift.max_num_features = max_num_features
     extraction.sift.first_octave = first_octave
     logger.info("extracting SIFT for %d image(s) (%d already done)", len(todo), len(good) - len(todo))
+    # Import first, in name order, so that image ids do not depend on which extraction thread
+    # finished first (they did: results changed from run to run with two threads).
+    new = [n for n in todo if n not in records]
+    if new:
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = camera_model
+        if camera_mode == "single" and len({r.camera_id for r in records.values()}) == 1:
+            reader.existing_camera_id = next(iter({r.camera_id for r in records.values()}))
+        if not db_path.exists():
+            pycolmap.Database.open(str(db_path)).close()
+        pycolmap.import_images(str(db_path), str(image_path), _CAMERA_MODES[camera_mode], image_names=new,
+                               options=reader)
     batches = [todo] if on_progress is None else [todo[i:i + batch_size] for i in range(0, len(todo), batch_size)]
     for k, names_k in enumerate(batches):
         reader = pycolmap.ImageReaderOptions()

@@ -100,6 +100,7 @@ def build_two_view_reconstruction(
     refine_extra_params: bool = False,
     max_num_iterations: int = 100,
     num_threads: int = 1,
+    max_point_error: float = 4.0,
 ) -> pycolmap.Reconstruction:
     """A two-image COLMAP model in the camera-1 frame, bundle-adjusted.
 
@@ -189,13 +190,33 @@ def build_two_view_reconstruction(
     if not summary.is_solution_usable():
         raise MappingError(f"two-view bundle adjustment failed for {name1} / {name2}: {summary.brief_report()}")
     rec.update_point_3d_errors()
+    removed = filter_points(rec, max_error=max_point_error)
     logger.info(
-        "two-view BA: focal %s -> %s, mean reprojection error %.3f px",
+        "two-view BA: focal %s -> %s, mean reprojection error %.3f px (%d points removed: behind a camera "
+        "or reprojected beyond %.1f px)",
         (round(float(focal1), 2), round(float(focal2), 2)),
         tuple(round(rec.cameras[o[1].camera_id].mean_focal_length(), 2) for o in objs),
-        rec.compute_mean_reprojection_error(),
+        rec.compute_mean_reprojection_error(), removed, max_point_error,
     )
     return rec
+
+
+def filter_points(rec: pycolmap.Reconstruction, *, max_error: float) -> int:
+    """Delete the 3D points that lie behind a camera observing them or whose reprojection error
+    exceeds `max_error` pixels (COLMAP's mapper filters its own; a model we return as is must
+    too: one point behind a camera makes COLMAP report an error of 1e154). Returns how many."""
+    bad = []
+    for pid, point in rec.points3D.items():
+        if point.error > max_error:
+            bad.append(pid)
+            continue
+        for el in point.track.elements:
+            if (rec.images[el.image_id].cam_from_world() * point.xyz)[2] <= 0:
+                bad.append(pid)
+                break
+    for pid in bad:
+        rec.delete_point3D(pid)
+    return len(bad)
 
 
 def write_reconstruction(rec: pycolmap.Reconstruction, path: str | os.PathLike[str]) -> Path:
