@@ -293,11 +293,15 @@ def init(db_path: str | Path, *, image_path: str | Path | None = None, output: s
             well_conditioned = min(
                 (e.conditioning for e in calib.pairs if {e.name1, e.name2} == {seed.name1, seed.name2}),
                 default=0.0) >= options.initial_pair.refine_focal_min_conditioning
+            # With two images the two-view model is the result: its bundle adjustment refines the
+            # focal lengths where the pair determines them, two free ones when well conditioned,
+            # one shared one (far better constrained) when the images are one camera.
+            shared = images[seed.name1].camera_id == images[seed.name2].camera_id
             rec = mapping.build_two_view_reconstruction(
                 db_path, seed.name1, seed.name2, seed_focal(calib, images_in, seed.name1),
                 seed_focal(calib, images_in, seed.name2),
                 seed.R, seed.t, seed.points3D, seed.idx1, seed.idx2,
-                refine_focal=well_conditioned and len(images) == 2, num_threads=options.num_threads)
+                refine_focal=len(images) == 2 and (well_conditioned or shared), num_threads=options.num_threads)
             mapping.write_reconstruction(rec, output / "init")
     with timings.stage("map"):
         models = run_mapping(db_path, image_path, output, rec, images, options, progress)
