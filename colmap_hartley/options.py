@@ -25,9 +25,10 @@ class FeatureOptions:
     # COLMAP's default (-1) upsamples the image first: ~4x slower for ~2.6x the keypoints, which
     # a pair's F does not need on large images (fountain_p11, 1536x1024: same focal accuracy at 0.29
     # of plain COLMAP's time) but small ones do (temple_ring, 640x480: 8/16 registered at 0, 16/16
-    # at -1). "auto": -1 when the images' longer side is at most `upsample_max_side`, else 0.
+    # at -1; sacre_coeur, ~1070 px: 9/10 at 0, 10/10 at -1). "auto": -1 when the images' longer
+    # side is at most `upsample_max_side`, else 0.
     first_octave: int | Literal["auto"] = "auto"
-    upsample_max_side: int = 1024
+    upsample_max_side: int = 1200
     # At first_octave 0 a 1536x1024 image gives ~4.7k keypoints, under the cap either way; the
     # cap bounds matching (quadratic in the count) on larger images.
     max_num_features: int = 4096
