@@ -212,13 +212,17 @@ def choose_seed(pairs: list[PairData], calib: calibration.Calibration, images_in
     more points, but not more than a usable triangulation angle (sacre_coeur: the only pair of
     known focal lengths had a 1-degree angle and gave a worse model than a 2-degree pair of guesses)."""
     po = options.initial_pair
+    min_inliers, min_angle = po.min_inliers, po.min_triangulation_angle
+    if len(images_in) == 2:
+        # The seed is the whole result: any sound pose beats no model (lund 01/02: 0.9 degrees).
+        min_inliers, min_angle = min(min_inliers, 15), min(min_angle, 0.25)
     evaluated = []
     for p in sorted(pairs, key=lambda p: -len(p.x1))[:max_candidates]:
         K1 = _intrinsics(seed_focal(calib, images_in, p.name1), images_in[p.name1].pp)
         K2 = _intrinsics(seed_focal(calib, images_in, p.name2), images_in[p.name2].pp)
         cand = initial_pair.evaluate_pair(
-            p.name1, p.name2, p.F, p.x1, p.x2, p.idx1, p.idx2, K1, K2, min_inliers=po.min_inliers,
-            min_angle_deg=po.min_triangulation_angle, max_homography_ratio=po.max_homography_ratio,
+            p.name1, p.name2, p.F, p.x1, p.x2, p.idx1, p.idx2, K1, K2, min_inliers=min_inliers,
+            min_angle_deg=min_angle, max_homography_ratio=po.max_homography_ratio,
             max_error=options.fundamental.max_error, h_ratio=p.stats.get("homography_ratio"))
         cand.score *= 0.5 ** sum(calib.images[n].focal is None for n in (p.name1, p.name2))
         evaluated.append(cand)
