@@ -15,7 +15,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "evaluate.py"
-FOUNTAIN = Path("/work/shared/datasets/fountain_p11-s0.5")
+from conftest import DATASETS  # noqa: E402
+
+FOUNTAIN = DATASETS / "fountain_p11-s0.5"
 
 sys.path.insert(0, str(ROOT / "scripts"))
 
@@ -51,7 +53,8 @@ def test_pose_auc_and_alignment_metrics():
     assert all(p["error_deg"] < 1e-5 for p in M.pair_errors(gt, est, list(gt)))
 
 
-@pytest.mark.skipif(not FOUNTAIN.is_dir(), reason=f"shared data set {FOUNTAIN} is not on this machine")
+@pytest.mark.skipif(not FOUNTAIN.is_dir(), reason=f"shared data set {FOUNTAIN} is not on this machine "
+                    "(set COLMAP_HARTLEY_DATASETS to the datasets folder of the workplace's shared/)")
 def test_quick_evaluation_on_fountain(tmp_path):
     out = tmp_path / "eval"
     proc = subprocess.run([sys.executable, str(SCRIPT), str(FOUNTAIN), "--quick", "--out", str(out)],
