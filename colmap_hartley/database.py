@@ -216,9 +216,16 @@ def check_database(path: str | os.PathLike[str]) -> None:
                 f"unexpected COLMAP schema in {p}: table {table} lacks column(s) {', '.join(lacking)} "
                 "(open it once with COLMAP/pycolmap 4.2 to migrate it, after keeping a copy)"
             )
+    if user_version // 10000 > _PYCOLMAP_USER_VERSION // 10000:
+        # A newer minor release may have changed the schema in ways the checks above do not see.
+        major, minor = divmod(user_version // 10000, 100)
+        raise DatabaseError(
+            f"database {p} was written by a newer COLMAP ({major}.{minor}, user_version {user_version}); "
+            "this tool uses pycolmap 4.2: work on a copy made with COLMAP 4.2, or update colmap-hartley"
+        )
     if user_version > _PYCOLMAP_USER_VERSION:
         logger.warning(
-            "database %s was written by a newer COLMAP (user_version %d > %d); reading it anyway",
+            "database %s was written by a newer COLMAP patch release (user_version %d > %d); reading it",
             p, user_version, _PYCOLMAP_USER_VERSION,
         )
 

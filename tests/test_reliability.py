@@ -67,6 +67,14 @@ def case_old_schema(tmp_path, scene):
     return ["--db", db], "older schema"
 
 
+def case_newer_schema(tmp_path, scene):
+    db = tmp_path / "newer.db"
+    pycolmap.Database.open(str(db)).close()
+    with sqlite3.connect(db) as conn:
+        conn.execute("PRAGMA user_version = 4030000")  # COLMAP 4.3
+    return ["--db", db], "newer COLMAP"
+
+
 def case_no_images(tmp_path, scene):
     db = tmp_path / "empty.db"
     pycolmap.Database.open(str(db)).close()
@@ -101,7 +109,8 @@ def case_nothing_readable(tmp_path, scene):
     return ["--db", tmp_path / "t.db", "--image_path", im], "no images in"
 
 
-@pytest.mark.parametrize("case", [case_missing_folder, case_sqlite_not_colmap, case_old_schema, case_no_images,
+@pytest.mark.parametrize("case", [case_missing_folder, case_sqlite_not_colmap, case_old_schema, case_newer_schema,
+                                  case_no_images,
                                   case_one_image, case_no_keypoints, case_no_verified_pairs,
                                   case_nothing_readable])
 def test_bad_input_gets_one_line_and_exit_1(demo_scene, tmp_path, capsys, case):
