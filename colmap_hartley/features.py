@@ -238,6 +238,9 @@ def ensure_matches(
     max_error: float = 4.0,
     seed: int | None = 0,
     verification_options: pycolmap.TwoViewGeometryOptions | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
+    chunks: int = 10,
+    min_chunk_pairs: int = 150,
 ) -> str:
     """Match and geometrically verify the pairs that have no matches yet; return the strategy used.
 
@@ -246,7 +249,11 @@ def ensure_matches(
     "vocabtree" (needs ``vocab_tree_path``), or "auto": exhaustive up to
     ``exhaustive_max_images`` images, then vocabtree when a tree file is given, else sequential.
     Verification estimates F/E/H with RANSAC (``max_error`` px, ``min_num_inliers``) as COLMAP
-    does; pass ``verification_options`` to override all of it.
+    does; pass ``verification_options`` to override all of it. With ``on_progress(done, total)``
+    exhaustive matching goes to COLMAP as ``chunks`` lists of image pairs (the same pairs, matched
+    and verified the same way; pycolmap's matchers report no progress of their own). Each call
+    costs about 0.2 s of set-up (fountain_p11: 1.9 s in one call, 5.5 s in 20), so a chunk holds at
+    least ``min_chunk_pairs`` pairs.
     """
     db_path = Path(db_path)
     check_database(db_path)
@@ -276,7 +283,21 @@ def ensure_matches(
         pycolmap.set_random_seed(int(seed))
     common = dict(matching_options=matching, verification_options=verification_options, device=pycolmap.Device.cpu)
     logger.info("matching %d images (%s)", n, strategy)
-    if strategy == "exhaustive":
+    if strategy == "exhaustive" and on_progress is not None:
+        names = sorted(read_images(db_path))
+        pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+        step = max(min_chunk_pairs, -(-len(pairs) // chunks))
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            for lo in range(0, len(pairs), step):
+                listing = Path(tmp) / f"pairs{lo}.txt"
+                listing.write_text("".join(f"{a} {b}\n" for a, b in pairs[lo:lo + step]))
+                pairing = pycolmap.ImportedPairingOptions()
+                pairing.match_list_path = str(listing)
+                pycolmap.match_image_pairs(str(db_path), pairing_options=pairing, **common)
+                on_progress(min(lo + step, len(pairs)), len(pairs))
+    elif strategy == "exhaustive":
         pycolmap.match_exhaustive(str(db_path), **common)
     elif strategy == "sequential":
         pairing = pycolmap.SequentialPairingOptions()

@@ -85,6 +85,12 @@ def _prepare_output(output: Path, overwrite: bool) -> None:
     (output / MARKER_NAME).write_text("written by colmap-hartley init; its outputs here may be replaced\n")
 
 
+def advance_bar(bar: tqdm, done: int, total: int) -> None:
+    """Move a tqdm bar to `done` of `total` (callbacks report totals, not increments)."""
+    bar.total = total
+    bar.update(done - bar.n)
+
+
 def resolve_first_octave(image_path: Path, fo) -> int:
     """SIFT's first octave: as configured, or for "auto" by the images' size."""
     if fo.first_octave != "auto":
@@ -116,11 +122,7 @@ def prepare_database(db_path: Path, image_path: Path | None, options: InitOption
         fo = options.features
         first_octave = resolve_first_octave(image_path, fo)
         bar = tqdm(desc="features", unit="image", disable=not progress)
-
-        def advance(done: int, total: int) -> None:
-            bar.total = total
-            bar.update(done - bar.n)
-
+        advance = lambda done, total: advance_bar(bar, done, total)  # noqa: E731
         try:
             skipped = features.ensure_features(
                 db_path, image_path, camera_mode=fo.camera_mode, camera_model=fo.camera_model,
@@ -132,10 +134,15 @@ def prepare_database(db_path: Path, image_path: Path | None, options: InitOption
         for name in skipped:
             logger.warning("skipped unreadable image %s", name)
         mo = options.matching
-        features.ensure_matches(
-            db_path, strategy=mo.strategy, exhaustive_max_images=mo.exhaustive_max_images,
-            sequential_overlap=mo.sequential_overlap, vocab_tree_path=mo.vocab_tree_path or None,
-            num_threads=options.num_threads, seed=options.seed)
+        bar = tqdm(desc="matching", unit="pair", disable=not progress)
+        try:
+            features.ensure_matches(
+                db_path, strategy=mo.strategy, exhaustive_max_images=mo.exhaustive_max_images,
+                sequential_overlap=mo.sequential_overlap, vocab_tree_path=mo.vocab_tree_path or None,
+                num_threads=options.num_threads, seed=options.seed,
+                on_progress=(lambda done, total: advance_bar(bar, done, total)) if progress else None)
+        finally:
+            bar.close()
     return backup
 
 
