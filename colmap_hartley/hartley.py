@@ -615,7 +615,8 @@ def pose_from_essential(E: np.ndarray, y1: np.ndarray, y2: np.ndarray):
     return R, t, X, in_front
 
 
-def _intrinsics(f: float, pp) -> np.ndarray:
+def intrinsics(f: float, pp) -> np.ndarray:
+    """K = [[f, 0, px], [0, f, py], [0, 0, 1]]."""
     return np.array([[f, 0.0, pp[0]], [0.0, f, pp[1]], [0.0, 0.0, 1.0]])
 
 
@@ -667,5 +668,5 @@ def uncalibrated_relative_pose(x1, x2, pp1, pp2, *, scale=None,
     if not res.ok:
         code = next(k for k, v in STATUS_NAMES.items() if v == res.status)
         return _failed(code, res.conditioning, F)
-    K1, K2 = _intrinsics(res.f1, pp1), _intrinsics(res.f2, pp2)
+    K1, K2 = intrinsics(res.f1, pp1), intrinsics(res.f2, pp2)
     return pose_from_fundamental(F, K1, K2, x1, x2, conditioning=res.conditioning)

@@ -438,10 +438,6 @@ def model_summary(rec: pycolmap.Reconstruction) -> dict:
     }
 
 
-def read_model(path: str | os.PathLike[str]) -> pycolmap.Reconstruction:
-    return pycolmap.Reconstruction(str(path))
-
-
 def set_colmap_verbosity(verbose: bool) -> None:
     """COLMAP logs every step through glog on stderr; keep warnings only unless verbose."""
     pycolmap.logging.minloglevel = 0 if verbose else 1

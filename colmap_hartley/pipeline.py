@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from colmap_hartley import calibration, database, features, fundamental, initial_pair, mapping
+from colmap_hartley import calibration, database, features, fundamental, hartley, initial_pair, mapping
 from colmap_hartley.options import InitOptions, as_dict
 
 logger = logging.getLogger(__name__)
@@ -198,10 +198,6 @@ def _image_inputs(images: dict[str, database.ImageRecord], shared_db_cameras: bo
 # ---------------------------------------------------------------------------------------- 4. seed
 
 
-def _intrinsics(f: float, pp) -> np.ndarray:
-    return np.array([[f, 0.0, pp[0]], [0.0, f, pp[1]], [0.0, 0.0, 1.0]])
-
-
 def default_focal(width: int, height: int) -> float:
     """COLMAP's starting focal length for a camera without EXIF."""
     return 1.2 * max(width, height)
@@ -225,8 +221,8 @@ def choose_seed(pairs: list[PairData], calib: calibration.Calibration, images_in
         min_inliers, min_angle = min(min_inliers, 15), min(min_angle, 0.25)
     evaluated = []
     for p in sorted(pairs, key=lambda p: -len(p.x1))[:max_candidates]:
-        K1 = _intrinsics(seed_focal(calib, images_in, p.name1), images_in[p.name1].pp)
-        K2 = _intrinsics(seed_focal(calib, images_in, p.name2), images_in[p.name2].pp)
+        K1 = hartley.intrinsics(seed_focal(calib, images_in, p.name1), images_in[p.name1].pp)
+        K2 = hartley.intrinsics(seed_focal(calib, images_in, p.name2), images_in[p.name2].pp)
         cand = initial_pair.evaluate_pair(
             p.name1, p.name2, p.F, p.x1, p.x2, p.idx1, p.idx2, K1, K2, min_inliers=min_inliers,
             min_angle_deg=min_angle, max_homography_ratio=po.max_homography_ratio,

@@ -679,7 +679,7 @@ def code_version() -> dict:
 
 
 def write_outputs(results: dict, out: Path, plots: bool) -> None:
-    md = [f"# colmap-hartley evaluation", "",
+    md = ["# colmap-hartley evaluation", "",
           f"pycolmap {results['pycolmap']}, {results['num_threads']} threads, seed {results['seed']}, "
           f"SIFT first_octave {results.get('first_octave')}; code {results['code']['commit']}"
           f"{' + uncommitted changes in ' + ', '.join(results['code']['modified']) if results['code']['modified'] else ''}"

@@ -57,7 +57,7 @@ def test_uncalibrated_relative_pose_exact(seed):
 def test_agrees_with_bougnoux_on_exact_and_noisy_F():
     """Hartley's algebra and Bougnoux's formula are two formulations of one function of F: they must
     agree on any rank-2 F, noisy or not, wherever both are defined."""
-    Fs, pp1s, pp2s, truth = [], [], [], []
+    Fs, pp1s, pp2s = [], [], []
     for seed, sc in scenes("general", range(300), n_points=40, noise_px=1.0):
         Fs += [sc.F, hartley.fundamental_8point(sc.x1, sc.x2)]
         pp1s += [sc.pp1] * 2
