@@ -441,3 +441,8 @@ def model_summary(rec: pycolmap.Reconstruction) -> dict:
 def set_colmap_verbosity(verbose: bool) -> None:
     """COLMAP logs every step through glog on stderr; keep warnings only unless verbose."""
     pycolmap.logging.minloglevel = 0 if verbose else 1
+
+
+def read_model(path: str | os.PathLike[str]) -> pycolmap.Reconstruction:
+    """A COLMAP model folder (binary or text) as a Reconstruction."""
+    return pycolmap.Reconstruction(str(path))
