@@ -445,7 +445,7 @@ def pooled_shared_focal(pairs: list[PairInput], images: dict[str, ImageInput], n
     E = D[None, :, :, None] * G[:, None] * D[None, :, None, :]  # [P, grid, 3, 3]
     sv = np.linalg.svd(E, compute_uv=False)
     cost = ((sv[..., 0] - sv[..., 1]) / (sv[..., 0] + sv[..., 1])) ** 2  # [P, grid]
-    # Each pair's cost is scaled by its own minimum-to-range so that no pair dominates by its noise.
+    # Cauchy-like robust cost (scale 0.01): a pair whose F is off cannot dominate the sum.
     robust = np.log1p(cost / 0.01**2)
     w = np.sqrt(np.array([len(p.x1) for p in use], float))
 
