@@ -438,14 +438,21 @@ def estimate_fundamental(
         return _failure(n, STATUS_FAILED, t0, method=method, reason="fewer than 8 inliers", **info)
 
     if refine:
-        # Measured on synthetic pairs (100-300 inliers, 30-40 % outliers, 0.5-1 px noise): least squares on
-        # the robust loop's inliers alone did not improve F (a hard threshold truncates the inliers'
-        # residual distribution); a Huber loss over a band of 3 x max_error did (clean-point Sampson RMS
-        # -6 to -9 %, focal median -5 to -7 %).
+        # Least squares over a band of 3 x max_error with a redescending (Cauchy) loss whose scale is
+        # 2.385 sigma, Cauchy's 95 %-efficiency constant, sigma from the robust inliers' residuals (MAD).
+        # Measured: on synthetic pairs it matches or beats Huber (median focal error 0.49 against 0.54 %
+        # with 5 % near-line outliers); on real pairs it stops a few mismatches lying 2-6 px off the
+        # epipolar line from bending F (fountain zoom, adjacent pairs: 0003/0004 -4.7 % with Huber
+        # at 0.5 px, 1.0 % with this; its 38 verified pairs: median 4.3 -> 2.9 %; plain fountain, 31 pairs:
+        # 0.9 -> 0.8 %, or 1.5 -> 1.7 % with fewer features). A hard threshold (the robust loop's inliers
+        # alone) is worse than either.
         band = np.abs(sampson_distances(F, y1, y2)) < 3.0 * max_error
         if band.sum() < 8:
             band = inl
-        Fr, rinfo = refine_fundamental(F, y1[band], y2[band], loss="huber", f_scale=0.5 * max_error)
+        r_inl = np.abs(sampson_distances(F, y1[inl], y2[inl]))
+        sigma = float(np.clip(1.4826 * np.median(r_inl), 0.05 * max_error, 0.5 * max_error))
+        Fr, rinfo = refine_fundamental(F, y1[band], y2[band], loss="cauchy", f_scale=2.385 * sigma)
+        rinfo["noise_sigma_px"] = sigma
         info["refinement"] = rinfo
         if rinfo.get("refined"):
             inl_r = np.abs(sampson_distances(Fr, y1, y2)) < max_error
