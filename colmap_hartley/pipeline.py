@@ -302,8 +302,12 @@ def init(db_path: str | Path, *, image_path: str | Path | None = None, output: s
                 default=0.0) >= options.initial_pair.refine_focal_min_conditioning
             # With two images the two-view model is the result: its bundle adjustment refines the
             # focal lengths where the pair determines them, two free ones when well conditioned,
-            # one shared one (far better constrained) when the images are one camera.
-            shared = images[seed.name1].camera_id == images[seed.name2].camera_id
+            # one shared one (far better constrained) when the images are one camera and the pair
+            # gave none. A shared focal the pair did give is kept: on the three good adjacent
+            # fountain pairs the fit of Hartley's two estimates was 0.1-0.6 % off, the two-view
+            # bundle adjustment with the principal point at the centre 0.6-2.1 %.
+            shared = (images[seed.name1].camera_id == images[seed.name2].camera_id
+                      and calib.images[seed.name1].focal is None)
             rec = mapping.build_two_view_reconstruction(
                 db_path, seed.name1, seed.name2, seed_focal(calib, images_in, seed.name1),
                 seed_focal(calib, images_in, seed.name2),
@@ -394,7 +398,7 @@ def run_mapping(db_path: Path, image_path: Path | None, output: Path, init_rec, 
 
 
 def export_model(rec, output: Path, options: InitOptions) -> dict:
-    from colmap_hartley import export  # open3d is imported only here
+    from colmap_hartley import export
 
     out = {"ply": str(output / "points.ply"), "num_points": export.write_ply(rec, output / "points.ply")}
     if options.export.render:

@@ -115,8 +115,8 @@ def _rotation_error_deg(R_est, R_true):
 @pytest.mark.parametrize("name", ["fountain_p11-s0.5", "fountain_p11-s0.5-zoom"])
 def test_two_image_subsets(tmp_path, name):
     """Every adjacent pair on its own (COLMAP 4.2.1 returns no model for any of them): a model
-    always; with good conditioning the focal lengths and rotation are right, or at least honestly
-    uncertain; where the optical axes nearly meet, no confident focal."""
+    always; with good conditioning both focal lengths within 2 % and the rotation within 1 degree;
+    where the optical axes nearly meet, no confident focal."""
     import json
 
     import pycolmap
@@ -148,11 +148,10 @@ def test_two_image_subsets(tmp_path, name):
         R_true = np.array(gt[b]["R"]) @ np.array(gt[a]["R"]).T
         assert _rotation_error_deg(R_est, R_true) < 1.0, (a, b)
         for n in (a, b):
-            err = abs(ims[n]["focal_init"] / gt[n]["K"][0][0] - 1)
-            # Within 2 %, or within the honest uncertainty (the zoom moves the principal point
-            # off the centre by up to 30 px, which two views cannot tell).
-            assert err <= 0.02 or err <= 2 * ims[n]["focal_sigma"], (a, b, n, err, ims[n])
-            if name == "fountain_p11-s0.5":
-                assert err <= 0.02, (a, b, n, err)
+            # Measured: at most 1.0 % (fountain 0.1-0.6 %, zoom 0.1-1.0 %), before and after the
+            # two-view bundle adjustment.
+            for key in ("focal_init", "focal_final"):
+                err = abs(ims[n][key] / gt[n]["K"][0][0] - 1)
+                assert err <= 0.02, (a, b, n, key, err, ims[n])
         checked += 1
     assert checked >= 3
