@@ -54,16 +54,27 @@ def _points_and_colours(reconstruction: pycolmap.Reconstruction) -> tuple[np.nda
     return xyz, rgb
 
 
-def _write_points(xyz: np.ndarray, rgb: np.ndarray, path: Path) -> None:
-    """Write points with uint8 colours as a binary PLY through open3d."""
-    import open3d as o3d
+_PLY_HEADER = (
+    "ply\nformat binary_little_endian 1.0\nelement vertex {n}\n"
+    "property double x\nproperty double y\nproperty double z\n"
+    "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+)
 
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, float)))
-    # open3d keeps colours as doubles in [0, 1] and writes them back as uint8 (round(255 c)): exact.
-    pcd.colors = o3d.utility.Vector3dVector(np.asarray(rgb, float) / 255.0)
+
+def _write_points(xyz: np.ndarray, rgb: np.ndarray, path: Path) -> None:
+    """Write points with uint8 colours as a binary PLY (the layout open3d writes and reads).
+
+    Written with numpy: importing open3d costs ~0.5 s, more than the rest of the export."""
+    vertex = np.empty(len(xyz), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"),
+                                       ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    for i, k in enumerate("xyz"):
+        vertex[k] = xyz[:, i]
+    for i, k in enumerate(("red", "green", "blue")):
+        vertex[k] = rgb[:, i]
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not o3d.io.write_point_cloud(str(path), pcd, write_ascii=False):
-        raise OSError(f"open3d could not write the point cloud to {path}")
+    with open(path, "wb") as fh:
+        fh.write(_PLY_HEADER.format(n=len(xyz)).encode("ascii"))
+        fh.write(vertex.tobytes())
 
 
 def write_ply(reconstruction: pycolmap.Reconstruction, path: str | os.PathLike) -> int:
@@ -77,29 +88,15 @@ def write_ply(reconstruction: pycolmap.Reconstruction, path: str | os.PathLike) 
         The number of points written.
 
     Raises:
-        OSError: If open3d cannot write the file.
+        OSError: If the file cannot be written.
     """
     path = Path(path)
     xyz, rgb = _points_and_colours(reconstruction)
-    if len(xyz) == 0:
-        # open3d refuses an empty cloud; an empty model is legitimate (e.g. a failed run), so say so.
+    if len(xyz) == 0:  # legitimate (e.g. a failed run), but worth saying
         logger.warning("Reconstruction has no 3D points; writing an empty PLY to %s", path)
-        _write_empty_ply(path)
-        return 0
     _write_points(xyz, rgb, path)
     logger.info("Wrote %d points to %s", len(xyz), path)
     return len(xyz)
-
-
-def _write_empty_ply(path: Path) -> None:
-    """A valid PLY header with zero vertices (same properties as open3d writes)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    header = (
-        "ply\nformat binary_little_endian 1.0\nelement vertex 0\n"
-        "property double x\nproperty double y\nproperty double z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-    )
-    path.write_bytes(header.encode("ascii"))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -447,10 +444,7 @@ def render_png(
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
     with tempfile.TemporaryDirectory(prefix="colmap_hartley_render_") as tmp:
         points_path, cameras_path = Path(tmp) / "points.ply", Path(tmp) / "cameras.json"
-        if len(xyz):
-            _write_points(xyz, rgb, points_path)
-        else:
-            _write_empty_ply(points_path)
+        _write_points(xyz, rgb, points_path)
         cameras_path.write_text(json.dumps(cameras))
         tmp_png = Path(tmp) / "render.png"
         for backend in backends:
