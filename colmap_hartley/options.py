@@ -29,6 +29,12 @@ class FeatureOptions:
     # side is at most `upsample_max_side`, else 0.
     first_octave: int | Literal["auto"] = "auto"
     upsample_max_side: int = 1200
+    # With "auto", a collection of at most `few_images` images is upsampled and keeps up to
+    # `few_images_max_num_features` keypoints whatever its size: with two views every match counts,
+    # and extraction is cheap. Zoom set, adjacent pairs of good conditioning: focal error at most
+    # 1.0 % this way, up to 10 % at first octave 0 and 4096 features. 0 turns this off.
+    few_images: int = 3
+    few_images_max_num_features: int = 16384
     # At first_octave 0 a 1536x1024 image gives ~4.7k keypoints, under the cap either way; the
     # cap bounds matching (quadratic in the count) on larger images.
     max_num_features: int = 4096

@@ -91,14 +91,20 @@ def advance_bar(bar: tqdm, done: int, total: int) -> None:
     bar.update(done - bar.n)
 
 
-def resolve_first_octave(image_path: Path, fo) -> int:
-    """SIFT's first octave: as configured, or for "auto" by the images' size."""
+def resolve_features(image_path: Path, fo) -> tuple[int, int]:
+    """SIFT's first octave and feature cap: as configured, or for "auto" by the images' size and
+    number (see `FeatureOptions`)."""
     if fo.first_octave != "auto":
-        return int(fo.first_octave)
+        return int(fo.first_octave), fo.max_num_features
+    count = len(features.list_images(image_path))
+    if count <= fo.few_images:
+        n = max(fo.max_num_features, fo.few_images_max_num_features)
+        logger.info("%d images: SIFT first octave -1 and up to %d features (every match counts)", count, n)
+        return -1, n
     side = features.typical_max_side(image_path)
     octave = -1 if side is not None and side <= fo.upsample_max_side else 0
     logger.info("SIFT first octave %d (images of about %s px)", octave, side)
-    return octave
+    return octave, fo.max_num_features
 
 
 def prepare_database(db_path: Path, image_path: Path | None, options: InitOptions,
@@ -120,13 +126,13 @@ def prepare_database(db_path: Path, image_path: Path | None, options: InitOption
         if not features.list_images(image_path):
             raise InitError(f"no images in {image_path} (looked for JPEG, PNG, TIFF ... files)")
         fo = options.features
-        first_octave = resolve_first_octave(image_path, fo)
+        first_octave, max_num_features = resolve_features(image_path, fo)
         bar = tqdm(desc="features", unit="image", disable=not progress)
         advance = lambda done, total: advance_bar(bar, done, total)  # noqa: E731
         try:
             skipped = features.ensure_features(
                 db_path, image_path, camera_mode=fo.camera_mode, camera_model=fo.camera_model,
-                max_num_features=fo.max_num_features, first_octave=first_octave,
+                max_num_features=max_num_features, first_octave=first_octave,
                 max_image_size=fo.max_image_size, num_threads=options.num_threads,
                 on_progress=advance if progress else None)
         finally:

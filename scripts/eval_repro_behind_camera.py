@@ -38,9 +38,10 @@ def main() -> int:
         opts = load_options(overrides={"export": {"render": False}})
         fo = opts.features
         db = work / "db.db"
+        first_octave, max_num_features = pipeline.resolve_features(args.set / "images", fo)
         features.ensure_features(db, args.set / "images", image_names=args.pair, camera_mode=fo.camera_mode,
-                                 camera_model=fo.camera_model, max_num_features=fo.max_num_features,
-                                 first_octave=pipeline.resolve_first_octave(args.set / "images", fo), max_image_size=fo.max_image_size)
+                                 camera_model=fo.camera_model, max_num_features=max_num_features,
+                                 first_octave=first_octave, max_image_size=fo.max_image_size)
         features.ensure_matches(db, seed=0)
         report = pipeline.init(db, output=work / "out", options=opts, progress=False)
         rec = pycolmap.Reconstruction(str(work / "out" / "sparse" / "0"))

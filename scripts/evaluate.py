@@ -214,9 +214,12 @@ def build_shared_db(s: ImageSet, work: Path, reuse: bool, first_octave: int | No
     # two threads the image ids (and, through RANSAC seeds per pair, a few verified inliers) change
     # from run to run, and lund's global mapping was seen to flip between 29/29 and 0/29 on that
     # alone. On this machine one thread was not slower (lund: 10 s either way).
+    # The whole set's settings serve its subsets too (one extraction for all methods), so pairs and
+    # triples here have fewer keypoints than `init` would extract for a folder of two or three.
+    first_octave, max_num_features = pipeline.resolve_features(s.image_dir, fo)
     skipped = features.ensure_features(
         db, s.image_dir, camera_mode=fo.camera_mode, camera_model=fo.camera_model,
-        max_num_features=fo.max_num_features, first_octave=pipeline.resolve_first_octave(s.image_dir, fo),
+        max_num_features=max_num_features, first_octave=first_octave,
         max_image_size=fo.max_image_size, num_threads=EXTRACTION_THREADS)
     t1 = time.perf_counter()
     if skipped:

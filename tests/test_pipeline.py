@@ -154,3 +154,25 @@ def test_output_folder_with_other_content_is_not_overwritten(demo_run, tmp_path)
     with pytest.raises(pipeline.InitError, match="not empty"):
         pipeline.init(db, output=out, options=fast_options(), progress=False)
     assert (out / "notes.txt").read_text() == "keep me"
+
+
+def test_presets_load_and_default_toml_is_the_defaults():
+    from pathlib import Path
+
+    from colmap_hartley.options import InitOptions, as_dict
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    assert as_dict(load_options(configs / "default.toml")) == as_dict(InitOptions())
+    for preset in configs.glob("*.toml"):
+        load_options(preset)
+
+
+def test_few_images_get_upsampled_features(tmp_path, demo_scene):
+    fo = load_options().features
+    few = tmp_path / "few"
+    few.mkdir()
+    for p in sorted(demo_scene.image_dir.iterdir())[:2]:
+        shutil.copy(p, few / p.name)
+    assert pipeline.resolve_features(few, fo) == (-1, fo.few_images_max_num_features)
+    fo.first_octave = 0  # an explicit choice is kept
+    assert pipeline.resolve_features(few, fo) == (0, fo.max_num_features)

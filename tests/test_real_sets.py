@@ -32,9 +32,9 @@ def matched(tmp_path_factory):
             path = dataset(name)
             db = tmp_path_factory.mktemp(name) / "database.db"
             fo = load_options().features
+            first_octave, max_num_features = pipeline.resolve_features(path / "images", fo)
             features.ensure_features(db, path / "images", camera_model=fo.camera_model,
-                                     first_octave=pipeline.resolve_first_octave(path / "images", fo),
-                                     max_num_features=fo.max_num_features,
+                                     first_octave=first_octave, max_num_features=max_num_features,
                                      max_image_size=fo.max_image_size, num_threads=2)
             features.ensure_matches(db, num_threads=2)
             cache[name] = (path, db)
@@ -131,8 +131,7 @@ def test_two_image_subsets(tmp_path, name):
         for n in (a, b):
             shutil.copy(path / "images" / n, images / n)
         report = pipeline.init(images.parent / "db.db", image_path=images, output=images.parent / "out",
-                               options=load_options(REPO / "configs" / "few-images.toml",
-                                                    {"export": {"render": False}}),
+                               options=load_options(None, {"export": {"render": False}}),
                                progress=False)
         assert report["registered_images"] == 2, (a, b)
         pair = report["pairs"][0]
