@@ -170,6 +170,7 @@ def build_two_view_reconstruction(
         track.add_element(image_id1, int(i1))
         track.add_element(image_id2, int(i2))
         rec.add_point3D(xyz, track)
+    rec.update_point_3d_errors()  # a new point's error is 0 until computed
     logger.info("two-view model %s / %s: %d points, mean reprojection error %.3f px before BA",
                 name1, name2, len(points3D), rec.compute_mean_reprojection_error())
 
