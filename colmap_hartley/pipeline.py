@@ -309,9 +309,10 @@ def init(db_path: str | Path, *, image_path: str | Path | None = None, output: s
             # With two images the two-view model is the result: its bundle adjustment refines the
             # focal lengths where the pair determines them, two free ones when well conditioned,
             # one shared one (far better constrained) when the images are one camera and the pair
-            # gave none. A shared focal the pair did give is kept: on the three good adjacent
-            # fountain pairs the fit of Hartley's two estimates was 0.1-0.6 % off, the two-view
-            # bundle adjustment with the principal point at the centre 0.6-2.1 %.
+            # gave none. A shared focal the pair did give is kept (unless well conditioned): on the
+            # three good adjacent fountain pairs (conditioning 0.02-0.04) the fit of Hartley's two
+            # estimates was 0.1-0.6 % off, the two-view BA with the principal point at the centre
+            # 0.6-2.1 %.
             shared = (images[seed.name1].camera_id == images[seed.name2].camera_id
                       and calib.images[seed.name1].focal is None)
             rec = mapping.build_two_view_reconstruction(
