@@ -12,47 +12,81 @@ Pure numpy (no pycolmap). The stages, each a function:
 3. `group_cameras`: images of one size are taken as one camera when a shared focal explains the
    pairs as well as separate ones do (a chi-square test), or as the user asks.
 
+4. `pooled_shared_focal`: one focal for a size class no pair identifies on its own, from all of
+   its pairs at once (equal focal lengths are identifiable where two free ones are not).
+
 Focal lengths are in pixels; principal points are known (COLMAP's convention, pixel centre at 0.5).
-The Mendonca-Cipolla cost (equal singular values of K2^T F K1) was tried for step 2 and dropped: with a
-shared focal it biased fountain_p11 by 2 % where this fit is within 0.2 %.
+What was tried and dropped is in docs/measurements.md ("Calibration").
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Literal
+from enum import StrEnum
 
 import numpy as np
 
-from colmap_hartley import hartley
+from colmap_hartley import geometry, hartley
+from colmap_hartley.statuses import describe
+from colmap_hartley.validation import OptionError, check_fields
 
 logger = logging.getLogger(__name__)
 
-ShareMode = Literal["auto", "always", "never"]
+
+class ShareMode(StrEnum):
+    AUTO = "auto"  # one focal for images of one size when the pairs agree
+    ALWAYS = "always"
+    NEVER = "never"
+
+
+class PairStatus(StrEnum):
+    """What a pair says about its two focal lengths. The first five are the solver's own outcomes."""
+
+    OK = "ok"
+    INVALID = hartley.Status.INVALID.value
+    NO_REAL_ROOT = hartley.Status.NO_REAL_ROOT.value
+    NEGATIVE_K2 = hartley.Status.NEGATIVE_K2.value
+    DEGENERATE = hartley.Status.DEGENERATE.value
+    TOO_FEW_INLIERS = "too few inliers"
+    PLANAR = "degenerate: planar scene or pure rotation"
+    ILL_CONDITIONED = "ill-conditioned"  # optical axes nearly coplanar, or unstable under resampling
+    IMPLAUSIBLE = "implausible focal length"
+
+
+class FocalStatus(StrEnum):
+    """How far an image's focal length can be trusted."""
+
+    OK = "ok"  # backed by well-conditioned pairs, sigma within `max_pair_sigma`
+    PRIOR = "prior"  # the user's own value, kept
+    SHARED = "shared"  # known only through its camera group
+    WEAK = "weak"  # a value, but a loose one
+    UNIDENTIFIABLE = "unidentifiable"  # no pair can tell: COLMAP's guess, bundle adjustment decides
+
+
+class SharingVerdict(StrEnum):
+    SHARED = "one camera"
+    SEPARATE = "separate cameras"
+    UNDECIDED = "undecided"  # too little evidence: left as they were
 
 
 @dataclass(kw_only=True)
 class CalibrationOptions:
-    """How pairs are judged and combined. Defaults were chosen on the fountain, lund and synthetic sets."""
+    """How pairs are judged and combined (docs/measurements.md, "Calibration", for the figures)."""
 
     # Bootstrap resamples of each pair's inliers: enough for a spread, cheap with the batch solver.
     bootstrap_samples: int = 32
     # How far the principal point may be from the image centre (std, a fraction of the larger side).
     # Each pair's sensitivity to it (by finite differences) is propagated into the reported focal
-    # sigma: near-degenerate pairs turn a small error there into a large one in the focal length
-    # (a pair's sensitivity is about 0.0085 / conditioning per 1 % shift, measured on fountain_p11;
-    # a digital zoom moves the principal point off the centre, and pair 0005/0006 of the zoom set,
-    # tight under resampling, was 13-19 % off). Weighting or gating pairs by it made the fit worse
-    # (fountain_p11: 0.3 % -> 4.7 %), so it only informs the uncertainty.
+    # sigma: near-degenerate pairs turn a small error there into a large one in the focal length.
+    # It only informs the uncertainty (weighting or gating pairs by it made the fit worse).
     principal_point_sigma: float = 0.01
     # A pair's focal lengths are used only when this fraction of its resamples also gives real ones...
     min_ok_fraction: float = 0.8
     # ... and their spread (std of log f, ~ relative error) is below this.
     max_pair_sigma: float = 0.10
     # Below this conditioning a pair is reported ill-conditioned whatever its bootstrap says: the axes
-    # (nearly) meet and a tight-looking estimate is still not to be trusted (sacre_coeur: a pair at
-    # 0.019 with 568 inliers and a 1.3 % bootstrap spread was 25 % off what bundle adjustment found).
+    # (nearly) meet and a tight-looking estimate is still not to be trusted.
     min_conditioning: float = 0.02
     # Pairs with fewer inliers give no estimate.
     min_inliers: int = 30
@@ -80,13 +114,15 @@ class CalibrationOptions:
     min_pair_sigma: float = 0.003
     # Focal lengths outside [min, max] x the larger image side are implausible for any camera.
     focal_bounds: tuple[float, float] = (0.1, 20.0)
-    seed: int = 0
 
     def __post_init__(self):
-        if self.share not in ("auto", "always", "never"):
-            raise ValueError(f"Unknown share mode: {self.share!r}; expected auto, always or never")
-        if self.bootstrap_samples < 0:
-            raise ValueError("bootstrap_samples must be >= 0")
+        check_fields(self, non_negative=("bootstrap_samples", "principal_point_sigma", "min_conditioning",
+                                         "min_inliers", "min_pair_sigma"),
+                     positive=("max_pair_sigma", "share_max_chi2", "share_max_spread", "max_shared_sigma"),
+                     fractions=("min_ok_fraction", "max_homography_ratio", "min_shared_agreement"))
+        lo, hi = self.focal_bounds
+        if not 0 < lo < hi:
+            raise OptionError(f"focal_bounds: expected 0 < min < max, got {list(self.focal_bounds)}")
 
 
 @dataclass(frozen=True)
@@ -120,7 +156,7 @@ class PairEstimate:
     num_inliers: int
     f1: float
     f2: float
-    status: str  # "ok" or why the pair gives no focal lengths
+    status: PairStatus
     conditioning: float
     sigma1: float  # bootstrap spread of log f1 (~ relative error); inf when unknown
     sigma2: float
@@ -129,10 +165,15 @@ class PairEstimate:
     pp_jacobian: np.ndarray | None = None  # [2, 4] d(log f1, log f2) / d(pp1, pp2), per pixel
     pp_sensitivity: tuple[float, float] = (np.nan, np.nan)  # change of log f1, log f2 for a
     # principal-point error of principal_point_sigma in both images
+    detail: str = ""  # why, for people
 
     @property
     def usable(self) -> bool:
-        return self.status == "ok"
+        return self.status is PairStatus.OK
+
+    @property
+    def status_text(self) -> str:
+        return describe(self.status, self.detail)
 
 
 @dataclass
@@ -140,10 +181,28 @@ class ImageFocal:
     name: str
     focal: float | None  # pixels; None when it cannot be identified
     sigma: float  # relative (std of log f); inf when unknown
-    status: str  # "ok", "prior", "shared", or why not
+    status: FocalStatus
     num_pairs: int  # usable pairs behind the estimate
     group: int = -1  # camera group index in Calibration.groups
     sigma_noise: float = np.inf  # the part of `sigma` due to match noise (principal point known)
+    detail: str = ""
+
+    @property
+    def status_text(self) -> str:
+        return describe(self.status, self.detail)
+
+
+@dataclass
+class SharingDecision:
+    """Whether the images of one size class share one camera, and why."""
+
+    label: str  # "11 images of 1536x1024"
+    verdict: SharingVerdict
+    detail: str  # the evidence, for people
+
+    @property
+    def text(self) -> str:
+        return f"{self.label}: {self.detail}"
 
 
 @dataclass
@@ -151,7 +210,7 @@ class Calibration:
     images: dict[str, ImageFocal]
     pairs: list[PairEstimate]
     groups: list[list[str]]  # images that share one focal length
-    sharing: list[str] = field(default_factory=list)  # sentences for the report
+    sharing: list[SharingDecision] = field(default_factory=list)
 
 
 # ------------------------------------------------------------------------------------------ pairs
@@ -160,28 +219,8 @@ class Calibration:
 def _bootstrap_fundamentals(x1: np.ndarray, x2: np.ndarray, samples: int, rng) -> np.ndarray:
     """Linear 8-point F (normalised, rank 2) of `samples` resamples with replacement: [B, 3, 3]."""
     n = len(x1)
-
-    def normaliser(x):
-        c = x.mean(0)
-        k = np.sqrt(2.0) / max(np.mean(np.linalg.norm(x - c, axis=1)), 1e-12)
-        return np.array([[k, 0, -k * c[0]], [0, k, -k * c[1]], [0, 0, 1.0]])
-
-    T1, T2 = normaliser(x1), normaliser(x2)
-    y1 = x1 @ T1[:2, :2].T + T1[:2, 2]
-    y2 = x2 @ T2[:2, :2].T + T2[:2, 2]
-    a = np.column_stack([y2[:, [0]] * y1, y2[:, [0]], y2[:, [1]] * y1, y2[:, [1]], y1, np.ones(n)])
     counts = rng.multinomial(n, np.full(n, 1.0 / n), size=samples).astype(float)  # [B, n]
-    M = np.einsum("bn,ni,nj->bij", counts, a, a)  # weighted normal equations
-    Fn = np.linalg.eigh(M)[1][:, :, 0].reshape(-1, 3, 3)
-    u, d, vt = np.linalg.svd(Fn)
-    d[:, 2] = 0.0
-    Fn = u @ (d[:, :, None] * vt)
-    F = np.einsum("ji,bjk,kl->bil", T2, Fn, T1)  # T2^T Fn T1
-    return F / np.linalg.norm(F, axis=(1, 2), keepdims=True)
-
-
-def _mad_std(v: np.ndarray) -> float:
-    return float(1.4826 * np.median(np.abs(v - np.median(v))))
+    return geometry.eight_point(x1, x2, weights=counts)
 
 
 def _log_covariance(f1: np.ndarray, f2: np.ndarray) -> tuple[float, float, float]:
@@ -190,23 +229,21 @@ def _log_covariance(f1: np.ndarray, f2: np.ndarray) -> tuple[float, float, float
     if len(f1) < 5:
         return np.inf, np.inf, 0.0
     l1, l2 = np.log(f1), np.log(f2)
-    s1, s2 = _mad_std(l1), _mad_std(l2)
+    s1, s2 = geometry.robust_std(l1), geometry.robust_std(l2)
     if not (s1 > 0 and s2 > 0):
         return s1, s2, 0.0
     z1, z2 = (l1 - np.median(l1)) / s1, (l2 - np.median(l2)) / s2
-    sp, sm = _mad_std(z1 + z2) ** 2, _mad_std(z1 - z2) ** 2
+    sp, sm = geometry.robust_std(z1 + z2) ** 2, geometry.robust_std(z1 - z2) ** 2
     rho = (sp - sm) / (sp + sm) if sp + sm > 0 else 0.0
     return s1, s2, float(np.clip(rho, -0.98, 0.98))
 
 
-def solve_pairs(pairs: list[PairInput], images: dict[str, ImageInput],
-                options: CalibrationOptions | None = None) -> list[PairEstimate]:
-    """Hartley's focal lengths of every pair, their status and bootstrap spread.
-
-    All pairs' F (and all resamples) go through the batch solver in one call.
+def solve_pairs(pairs: list[PairInput], images: dict[str, ImageInput], options: CalibrationOptions,
+                *, seed: int) -> list[PairEstimate]:
+    """Hartley's focal lengths of every pair, their status and bootstrap spread (resamples drawn
+    with `seed`). All pairs' F (and all resamples) go through the batch solver in one call.
     """
-    options = options or CalibrationOptions()
-    rng = np.random.default_rng(options.seed)
+    rng = np.random.default_rng(seed)
     if not pairs:
         return []
     pp1 = np.array([images[p.name1].pp for p in pairs], float)
@@ -230,29 +267,29 @@ def solve_pairs(pairs: list[PairInput], images: dict[str, ImageInput],
         frac = float(ok_b.mean()) if sizes[i] else 0.0
         s1, s2, rho = _log_covariance(bf1[lo:hi][ok_b], bf2[lo:hi][ok_b]) if sizes[i] else (np.inf, np.inf, 0.0)
         lo = hi
-        st = hartley.STATUS_NAMES[int(status[i])]
+        st, detail = PairStatus(hartley.Status.from_code(status[i]).value), ""
         n_in = len(p.x1)
         max_side1 = max(images[p.name1].width, images[p.name1].height)
         max_side2 = max(images[p.name2].width, images[p.name2].height)
         lo_b, hi_b = options.focal_bounds
+        ok = st is PairStatus.OK
         if n_in < options.min_inliers:
-            st = f"too few inliers ({n_in} < {options.min_inliers})"
+            st, detail = PairStatus.TOO_FEW_INLIERS, f"({n_in} < {options.min_inliers})"
         elif p.homography_ratio > options.max_homography_ratio:
-            st = (f"degenerate: planar scene or pure rotation ({p.homography_ratio:.0%} of the inliers "
-                  "fit one homography)")
-        elif st == "ok" and cond[i] < options.min_conditioning:
-            st = f"ill-conditioned: optical axes nearly coplanar (conditioning {cond[i]:.3g})"
-        elif st == "ok" and (frac < options.min_ok_fraction or max(s1, s2) > options.max_pair_sigma):
-            st = (f"ill-conditioned: unstable under resampling (spread {max(s1, s2):.2g}, "
-                  f"{frac:.0%} of resamples real)")
-        elif st == "ok" and not (lo_b * max_side1 <= f1[i] <= hi_b * max_side1
-                                 and lo_b * max_side2 <= f2[i] <= hi_b * max_side2):
-            st = "implausible focal length"
+            st, detail = PairStatus.PLANAR, f"({p.homography_ratio:.0%} of the inliers fit one homography)"
+        elif ok and cond[i] < options.min_conditioning:
+            st, detail = PairStatus.ILL_CONDITIONED, f"optical axes nearly coplanar (conditioning {cond[i]:.3g})"
+        elif ok and (frac < options.min_ok_fraction or max(s1, s2) > options.max_pair_sigma):
+            st, detail = (PairStatus.ILL_CONDITIONED, f"unstable under resampling (spread {max(s1, s2):.2g}, "
+                                                      f"{frac:.0%} of resamples real)")
+        elif ok and not (lo_b * max_side1 <= f1[i] <= hi_b * max_side1
+                         and lo_b * max_side2 <= f2[i] <= hi_b * max_side2):
+            st = PairStatus.IMPLAUSIBLE
         floor = options.min_pair_sigma
         shift = options.principal_point_sigma * np.array([max_side1, max_side1, max_side2, max_side2])
         sens = tuple(float(v) for v in np.linalg.norm(J[i] * shift, axis=1))
         out.append(PairEstimate(p.name1, p.name2, n_in, float(f1[i]), float(f2[i]), st, float(cond[i]),
-                                max(s1, floor), max(s2, floor), frac, rho, J[i], sens))
+                                max(s1, floor), max(s2, floor), frac, rho, J[i], sens, detail))
     return out
 
 
@@ -371,12 +408,11 @@ def _initial_groups(images: dict[str, ImageInput]) -> list[list[str]]:
 
 
 def group_cameras(estimates: list[PairEstimate], images: dict[str, ImageInput],
-                  options: CalibrationOptions | None = None) -> tuple[list[list[str]], list[str]]:
-    """Which images share one focal length, and why (sentences for the report)."""
-    options = options or CalibrationOptions()
+                  options: CalibrationOptions) -> tuple[list[list[str]], list[SharingDecision]]:
+    """Which images share one focal length, and why."""
     groups = _initial_groups(images)
-    notes: list[str] = []
-    if options.share == "never":
+    notes: list[SharingDecision] = []
+    if options.share is ShareMode.NEVER:
         return groups, notes
     by_size: dict[tuple[int, int], list[int]] = {}
     for gi, members in enumerate(groups):
@@ -390,16 +426,16 @@ def group_cameras(estimates: list[PairEstimate], images: dict[str, ImageInput],
             continue
         names = [n for gi in gis for n in groups[gi]]
         label = f"{len(names)} images of {size[0]}x{size[1]}"
-        if options.share == "always":
+        if options.share is ShareMode.ALWAYS:
             share = True
-            notes.append(f"{label}: one camera (share = always)")
+            notes.append(SharingDecision(label, SharingVerdict.SHARED, "one camera (share = always)"))
         else:
             sep_of = {n: gi for gi, members in enumerate(groups) for n in members}
             fixed = {sep_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
             separate = fit_focals(estimates, sep_of, fixed)
             known = [gi for gi in gis if gi in separate.focal]
             if len(known) < 2:
-                notes.append(f"{label}: fewer than two identified pair by pair")
+                notes.append(SharingDecision(label, SharingVerdict.UNDECIDED, "fewer than two identified pair by pair"))
                 continue
             joint_of = {n: (gis[0] if sep_of[n] in gis else sep_of[n]) for n in sep_of}
             joint = fit_focals(estimates, joint_of, fixed)
@@ -407,8 +443,10 @@ def group_cameras(estimates: list[PairEstimate], images: dict[str, ImageInput],
             spread = float(np.std(np.log([separate.focal[gi] for gi in known])))
             share = per_merge <= options.share_max_chi2 or spread <= options.share_max_spread
             verdict = "share one camera" if share else "are different cameras (or a zoom)"
-            notes.append(f"{label}: {len(known)} identified, focal spread {spread:.1%}, chi-square "
-                         f"increase per merged image {per_merge:.2g}: {verdict}")
+            notes.append(SharingDecision(
+                label, SharingVerdict.SHARED if share else SharingVerdict.SEPARATE,
+                f"{len(known)} identified, focal spread {spread:.1%}, chi-square increase per merged image "
+                f"{per_merge:.2g}: {verdict}"))
         if share:
             merged.update(gis)
             new_groups.append(names)
@@ -424,16 +462,15 @@ def _centred(pair: PairInput, images: dict[str, ImageInput]) -> np.ndarray:
 
 
 def pooled_shared_focal(pairs: list[PairInput], images: dict[str, ImageInput], names: set[str],
-                        options: CalibrationOptions | None = None, grid: int = 240, boot: int = 100):
+                        options: CalibrationOptions, *, seed: int, grid: int = 240, boot: int = 100):
     """One focal for all images in `names` (one camera), from all their pairs at once.
 
     With f1 = f2 = f, E(f) = K^T F K must have two equal singular values; the cost of a pair is
     ((s1 - s2) / (s1 + s2))^2, robustly summed (Cauchy) over the pairs, minimised over a log grid of
     f from 0.2 to 5 times the larger image side, then polished by a parabola. The spread is the
     MAD of the minimisers over a bootstrap of the pairs. Returns (f, sigma, number of pairs) or None
-    when there is no interior minimum.
+    when there is no interior minimum. The bootstrap draws with `seed`.
     """
-    options = options or CalibrationOptions()
     use = [p for p in pairs if p.name1 in names and p.name2 in names and len(p.x1) >= options.min_inliers]
     if len(use) < 2:
         return None
@@ -468,23 +505,22 @@ def pooled_shared_focal(pairs: list[PairInput], images: dict[str, ImageInput], n
         logger.info("pooled shared focal %.0f px: only %.0f%% of %d pairs agree", np.exp(best),
                     100 * agreement, len(use))
         return None
-    rng = np.random.default_rng(options.seed)
+    rng = np.random.default_rng(seed)
     draws = [argmin(w * rng.multinomial(len(use), np.full(len(use), 1 / len(use)))) for _ in range(boot)]
     draws = np.array([d for d in draws if d is not None])
     if len(draws) < boot // 2:
         return None
-    sigma = max(_mad_std(draws), options.min_pair_sigma)
+    sigma = max(geometry.robust_std(draws), options.min_pair_sigma)
     return float(np.exp(best)), float(sigma), len(use)
 
 
 # ------------------------------------------------------------------------------------------ entry
 
 
-def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
-              options: CalibrationOptions | None = None) -> Calibration:
+def calibrate(pairs: list[PairInput], images: dict[str, ImageInput], options: CalibrationOptions, *,
+              seed: int) -> Calibration:
     """Per-image focal lengths from the pairs, with status, uncertainty and camera sharing."""
-    options = options or CalibrationOptions()
-    estimates = solve_pairs(pairs, images, options)
+    estimates = solve_pairs(pairs, images, options, seed=seed)
     groups, notes = group_cameras(estimates, images, options)
     group_of = {n: g for g, members in enumerate(groups) for n in members}
     fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
@@ -492,7 +528,7 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
     fit = fit_focals(estimates, group_of, fixed, pp_sigma)
     # Size classes none of whose images the pairs identify: one shared focal from all their pairs.
     merged: dict[frozenset, tuple[float, float, int] | None] = {}
-    if options.share != "never":
+    if options.share is not ShareMode.NEVER:
         classes: dict[tuple[int, int], set[str]] = {}
         for n, img in images.items():
             if img.prior_focal is None:
@@ -500,18 +536,20 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
         for size, names in classes.items():
             if len(names) < 2 or any(group_of[n] in fit.focal for n in names):
                 continue
-            res = pooled_shared_focal(pairs, images, names, options)
+            res = pooled_shared_focal(pairs, images, names, options, seed=seed)
             label = f"{len(names)} images of {size[0]}x{size[1]}"
             if res is None or res[1] > options.max_shared_sigma:
                 why = "the pairs disagree" if res is None else f"spread {res[1]:.0%}"
-                notes.append(f"{label}: no pair identifies a focal, nor do all pairs together ({why}); "
-                             "assumed one camera (same size, nothing against it), left to COLMAP's bundle "
-                             "adjustment from its default start")
+                notes.append(SharingDecision(
+                    label, SharingVerdict.SHARED,
+                    f"no pair identifies a focal, nor do all pairs together ({why}); assumed one camera (same "
+                    "size, nothing against it), left to COLMAP's bundle adjustment from its default start"))
                 res = None
             else:
-                notes.append(f"{label}: no pair identifies a focal on its own (two free focal lengths); "
-                             f"assumed one camera, whose focal {res[0]:.0f} px (spread {res[1]:.1%}) was "
-                             f"fitted to {res[2]} pairs at once")
+                notes.append(SharingDecision(
+                    label, SharingVerdict.SHARED,
+                    f"no pair identifies a focal on its own (two free focal lengths); assumed one camera, whose "
+                    f"focal {res[0]:.0f} px (spread {res[1]:.1%}) was fitted to {res[2]} pairs at once"))
             merged[frozenset(names)] = res
     if merged:
         groups = [g for g in groups if not any(set(g) <= m for m in merged)] + [sorted(m) for m in merged]
@@ -530,17 +568,22 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput],
         for n in members:
             k = usable_pairs[n]
             if images[n].prior_focal is not None:
-                out[n] = ImageFocal(n, float(images[n].prior_focal), 0.0, "prior", k, g)
+                out[n] = ImageFocal(n, float(images[n].prior_focal), 0.0, FocalStatus.PRIOR, k, g)
             elif g in pooled:
-                out[n] = ImageFocal(n, pooled[g][0], pooled[g][1], "shared: one camera assumed", k, g)
+                out[n] = ImageFocal(n, pooled[g][0], pooled[g][1], FocalStatus.SHARED, k, g,
+                                    detail="one camera assumed")
             elif g in fit.focal:
-                status = "ok" if k else "shared"  # "shared": known only through its camera group
+                # "shared": known only through its camera group
+                status, detail = (FocalStatus.OK if k else FocalStatus.SHARED), ""
                 if fit.sigma[g] > options.max_pair_sigma:
-                    status = f"weak: uncertain by {fit.sigma[g]:.0%} (near-degenerate pairs, principal point)"
-                out[n] = ImageFocal(n, fit.focal[g], fit.sigma[g], status, k, g, fit.sigma_noise[g])
+                    status = FocalStatus.WEAK
+                    detail = f"uncertain by {fit.sigma[g]:.0%} (near-degenerate pairs, principal point)"
+                out[n] = ImageFocal(n, fit.focal[g], fit.sigma[g], status, k, g, fit.sigma_noise[g], detail)
             elif g in unidentified_shared:
-                out[n] = ImageFocal(n, None, np.inf, "unidentifiable: degenerate or ill-conditioned pairs; "
-                                    "one camera assumed, focal left to bundle adjustment", 0, g)
+                out[n] = ImageFocal(n, None, np.inf, FocalStatus.UNIDENTIFIABLE, 0, g,
+                                    detail="degenerate or ill-conditioned pairs; one camera assumed, focal left to "
+                                           "bundle adjustment")
             else:
-                out[n] = ImageFocal(n, None, np.inf, "unidentifiable: no well-conditioned pair", 0, g)
+                out[n] = ImageFocal(n, None, np.inf, FocalStatus.UNIDENTIFIABLE, 0, g,
+                                    detail="no well-conditioned pair")
     return Calibration(out, estimates, groups, notes)

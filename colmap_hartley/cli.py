@@ -1,15 +1,17 @@
-"""Command line: `colmap-hartley init ...` (a thin layer over `colmap_hartley.pipeline.init`)."""
+"""Command line: `colmap-hartley init|calibrate ...`, a thin layer over `colmap_hartley.pipeline`."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import signal
 import sys
 from pathlib import Path
 
 from colmap_hartley import __version__
+
+# The stage modules (pycolmap, OpenCV, scipy: a second or more) are imported inside main(), so that
+# an interrupt during the start-up is the same clean stop as one later.
 
 logger = logging.getLogger("colmap_hartley")
 
@@ -35,27 +37,37 @@ Examples:
   colmap-hartley init --demo                               built-in scene, no data needed
   colmap-hartley init --db project.db --image_path images  extract, match, calibrate, map
   colmap-hartley init --db project.db --config configs/few-images.toml
-Exit status: 0 done; 1 bad input or nothing reconstructed; 2 done, but no focal length could be
-recovered from the images (every pair degenerate: the model starts from COLMAP's guess and its
-bundle adjustment); 130 interrupted (SIGINT or SIGTERM)."""
+Exit status: 0 a model was written (a focal length the images could not give is a warning and a
+report field; --require_focal makes it exit status 2); 1 bad input or nothing reconstructed;
+130 interrupted (SIGINT or SIGTERM)."""
+
+CALIBRATE_EPILOG = """\
+Runs the stages of init up to the calibration (extraction and matching where missing, robust F,
+Hartley's focal lengths, camera sharing) and writes the focal lengths and shared cameras into the
+database, then stops: COLMAP's or GLOMAP's own mapper, or hloc, continues from the database.
+Writes DB.hartley-backup and OUTPUT/report.json (no model).
+
+Examples:
+  colmap-hartley calibrate --db project.db --image_path images
+  colmap mapper --database_path project.db --image_path images --output_path sparse
+Exit status: 0 done (--require_focal: 2 when no focal length could be recovered); 1 bad input;
+130 interrupted."""
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="colmap-hartley", description=DESCRIPTION,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    p = sub.add_parser("init", help="calibrate the cameras and reconstruct (the main job)",
-                       description=DESCRIPTION, epilog=INIT_EPILOG,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+def _add_common(p: argparse.ArgumentParser, *, demo: bool) -> None:
+    from colmap_hartley.calibration import ShareMode
+    from colmap_hartley.features import CameraMode
+    from colmap_hartley.mapping import Mapper
+
     src = p.add_argument_group("input")
     src.add_argument("--db", type=Path, help="COLMAP database (created from --image_path if missing)")
     src.add_argument("--image_path", type=Path,
                      help="folder of the images; features and matches missing from the database are "
                           "computed with COLMAP's SIFT (CPU)")
-    src.add_argument("--demo", action="store_true",
-                     help="run on a built-in rendered scene (six cameras of different, known focal "
-                          "lengths) and compare with the truth; needs no data")
+    if demo:
+        src.add_argument("--demo", action="store_true",
+                         help="run on a built-in rendered scene (six cameras of different, known focal "
+                              "lengths) and compare with the truth; needs no data")
     out = p.add_argument_group("output")
     out.add_argument("--output", type=Path, default=None,
                      help="output folder (default: hartley/ next to the database; demo: hartley-demo/)")
@@ -64,26 +76,52 @@ def _build_parser() -> argparse.ArgumentParser:
     opt = p.add_argument_group("options (override the preset)")
     opt.add_argument("--config", type=Path,
                      help="TOML preset (configs/default.toml, configs/large.toml, configs/few-images.toml)")
-    opt.add_argument("--mapper", choices=["incremental", "global"],
-                     help="continue with COLMAP's incremental mapper (default) or run its global mapper "
-                          "from our calibration")
-    opt.add_argument("--share", choices=["auto", "always", "never"],
+    if demo:
+        opt.add_argument("--mapper", choices=[m.value for m in Mapper],
+                         help="continue with COLMAP's incremental mapper (default) or run its global mapper "
+                              "from our calibration")
+    opt.add_argument("--share", choices=[m.value for m in ShareMode],
                      help="one focal for images of one size: when the pairs agree (auto), or force it")
-    opt.add_argument("--camera_mode", choices=["per_image", "single"],
+    opt.add_argument("--camera_mode", choices=[m.value for m in CameraMode],
                      help="cameras made when importing images: one per image (default) or one shared")
     opt.add_argument("--num_threads", type=int, help="threads for COLMAP (default 2)")
     opt.add_argument("--seed", type=int, help="random seed (default 0: runs are repeatable)")
-    opt.add_argument("--no_render", action="store_true", help="skip the PNG rendering")
+    if demo:
+        opt.add_argument("--no_render", action="store_true", help="skip the PNG rendering")
+    opt.add_argument("--require_focal", action="store_true",
+                     help="exit with status 2 when no focal length could be recovered from the images")
     log = p.add_argument_group("messages")
     log.add_argument("-v", "--verbose", action="store_true",
                      help="debug messages, COLMAP's own log and tracebacks on errors")
     log.add_argument("-q", "--quiet", action="store_true", help="warnings and the summary only; no progress bars")
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad flags are bad input like any other: one line, exit status 1."""
+
+    def error(self, message):
+        self.exit(1, f"colmap-hartley: error: {message} (see {self.prog} --help)\n")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="colmap-hartley", description=DESCRIPTION,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
+    p = sub.add_parser("init", help="calibrate the cameras and reconstruct (the main job)",
+                       description=DESCRIPTION, epilog=INIT_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_common(p, demo=True)
+    c = sub.add_parser("calibrate", help="calibrate the cameras into the database and stop (for other mappers)",
+                       description=DESCRIPTION, epilog=CALIBRATE_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_common(c, demo=False)
     return parser
 
 
 def _overrides(args) -> dict:
     o: dict = {}
-    if args.mapper:
+    if getattr(args, "mapper", None):
         o.setdefault("mapping", {})["mapper"] = args.mapper
     if args.share:
         o.setdefault("calibration", {})["share"] = args.share
@@ -93,57 +131,74 @@ def _overrides(args) -> dict:
         o["num_threads"] = args.num_threads
     if args.seed is not None:
         o["seed"] = args.seed
-        o.setdefault("calibration", {})["seed"] = args.seed
-    if args.no_render:
+    if getattr(args, "no_render", False):
         o.setdefault("export", {})["render"] = False
     return o
 
 
-def _fmt(v, spec="{:.1f}"):
-    return "-" if v is None else spec.format(v)
+NO_FOCAL = ("no focal length could be recovered from these images (every pair is degenerate or "
+            "ill-conditioned, see report.json); the model starts from COLMAP's guess")
 
 
-def summary(report: dict, truth: dict | None = None) -> str:
-    """The readable account printed at the end of a run."""
-    lines = []
-    head = f"{'image':<24} {'focal_init':>10} {'sigma':>6} {'focal_final':>11}  status"
-    if truth:
-        head = f"{'image':<24} {'true':>8} {'focal_init':>10} {'err':>6} {'sigma':>6} {'focal_final':>11} {'err':>6}  status"
-    lines.append(head)
-    for name, im in sorted(report["images"].items()):
-        sig = _fmt(None if im["focal_sigma"] is None else 100 * im["focal_sigma"], "{:.1f}%")
-        status = im["focal_status"] + ("" if im["registered"] else "; not registered")
-        if truth:
-            f = truth.get(name)
-            e1 = None if (f is None or im["focal_init"] is None) else 100 * (im["focal_init"] / f - 1)
-            e2 = None if (f is None or im["focal_final"] is None) else 100 * (im["focal_final"] / f - 1)
-            lines.append(f"{name[:24]:<24} {_fmt(f):>8} {_fmt(im['focal_init']):>10} {_fmt(e1, '{:+.1f}%'):>6} "
-                         f"{sig:>6} {_fmt(im['focal_final']):>11} {_fmt(e2, '{:+.1f}%'):>6}  {status}")
-        else:
-            lines.append(f"{name[:24]:<24} {_fmt(im['focal_init']):>10} {sig:>6} {_fmt(im['focal_final']):>11}  {status}")
-    counts: dict[str, int] = {}
-    for p in report["pairs"]:
-        key = p["status"].split(":")[0].split(" (")[0]
-        counts[key] = counts.get(key, 0) + 1
-    lines.append("pairs: " + ", ".join(f"{n} {k}" for k, n in sorted(counts.items(), key=lambda kv: -kv[1])))
-    for note in report["camera_sharing"]:
-        lines.append("cameras: " + note)
-    ip = report["initial_pair"]
-    if ip is None:
-        lines.append("initial pair: none of ours fit (see report.json); COLMAP chose its own")
+def _finish(report, args) -> int:
+    """The exit status of a finished run (the summary is printed)."""
+    if not report.focal_recovered:
+        print(f"colmap-hartley: {'error' if args.require_focal else 'warning'}: {NO_FOCAL}", file=sys.stderr)
+        return 2 if args.require_focal else 0
+    return 0
+
+
+def _input(args) -> tuple[Path, Path | None, Path]:
+    if args.db is None:
+        from colmap_hartley.pipeline import InitError
+
+        raise InitError("--db is required (or --demo for the built-in scene)")
+    return args.db, args.image_path, args.output or args.db.parent / "hartley"
+
+
+def run_init(args) -> int:
+    from colmap_hartley import pipeline
+    from colmap_hartley.options import load_options
+    from colmap_hartley.report import format_summary
+
+    options = load_options(args.config, _overrides(args))
+    truth = None
+    if args.demo:
+        from colmap_hartley import demo
+
+        output = args.output or Path("hartley-demo")
+        scene_dir = output.parent / (output.name + "-scene")
+        logger.info("rendering the demo scene into %s", scene_dir)
+        scene = demo.make_demo_scene(scene_dir)
+        db, image_path = scene_dir / "database.db", scene.image_dir
+        truth = {n: c.focal for n, c in scene.cameras.items()}
+        if db.exists():
+            db.unlink()  # the demo is built anew each time
     else:
-        lines.append(f"initial pair: {ip['image1']} + {ip['image2']} ({ip['points']} points, median "
-                     f"triangulation angle {ip['median_triangulation_angle_deg']:.1f} deg)")
-    err = report["mean_reprojection_error"]
-    lines.append(f"registered {report['registered_images']}/{report['num_images']} images, "
-                 f"{report['points3D']} points, mean reprojection error {_fmt(err, '{:.2f}')} px")
-    lines.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in report["timings_s"].items()))
-    exp = report.get("export", {})
-    lines.append(f"wrote {report['output']}/sparse/, report.json" + (", points.ply" if exp.get("ply") else "")
-                 + (", points.png" if exp.get("png") else ""))
-    if report.get("backup"):
-        lines.append(f"database backup: {report['backup']}")
-    return "\n".join(lines)
+        db, image_path, output = _input(args)
+    report = pipeline.init(db, image_path=image_path, output=output, options=options,
+                           overwrite=args.overwrite or args.demo, progress=not args.quiet)
+    if truth:
+        report.truth_focal = truth
+        report.write(Path(report.output))
+    print(format_summary(report))
+    if report.registered_images < 2:
+        print("colmap-hartley: error: no model could be reconstructed", file=sys.stderr)
+        return 1
+    return _finish(report, args)
+
+
+def run_calibrate(args) -> int:
+    from colmap_hartley import pipeline
+    from colmap_hartley.options import load_options
+    from colmap_hartley.report import format_summary
+
+    options = load_options(args.config, _overrides(args))
+    db, image_path, output = _input(args)
+    report = pipeline.calibrate_only(db, image_path=image_path, output=output, options=options,
+                                     overwrite=args.overwrite, progress=not args.quiet)
+    print(format_summary(report))
+    return _finish(report, args)
 
 
 def _raise_interrupt(signum, frame):
@@ -160,67 +215,31 @@ def _configure_logging(verbose: bool, quiet: bool) -> None:
     mapping.set_colmap_verbosity(verbose)
 
 
-def run_init(args) -> int:
-    from colmap_hartley import pipeline
-    from colmap_hartley.options import load_options
-
-    options = load_options(args.config, _overrides(args))
-    truth = None
-    if args.demo:
-        from colmap_hartley import demo
-
-        output = args.output or Path("hartley-demo")
-        scene_dir = output.parent / (output.name + "-scene")
-        logger.info("rendering the demo scene into %s", scene_dir)
-        scene = demo.make_demo_scene(scene_dir)
-        db, image_path = scene_dir / "database.db", scene.image_dir
-        truth = {n: c.focal for n, c in scene.cameras.items()}
-        if db.exists():
-            db.unlink()  # the demo is built anew each time
-    else:
-        if args.db is None:
-            raise pipeline.InitError("--db is required (or --demo for the built-in scene)")
-        db, image_path = args.db, args.image_path
-        output = args.output or db.parent / "hartley"
-    report = pipeline.init(db, image_path=image_path, output=output, options=options,
-                           overwrite=args.overwrite or args.demo, progress=not args.quiet)
-    if truth:
-        report["truth_focal"] = truth
-        (Path(report["output"]) / pipeline.REPORT_NAME).write_text(json.dumps(report, indent=2))
-    print(summary(report, truth))
-    if report["registered_images"] < 2:
-        print("colmap-hartley: error: no model could be reconstructed", file=sys.stderr)
-        return 1
-    if all(im["focal_init"] is None for im in report["images"].values()):
-        print("colmap-hartley: no focal length could be recovered from these images (every pair is "
-              "degenerate or ill-conditioned, see report.json); the model starts from COLMAP's guess",
-              file=sys.stderr)
-        return 2
-    return 0
-
-
 def main(argv: list[str] | None = None) -> int:
-    args = _build_parser().parse_args(argv)
-    _configure_logging(args.verbose, args.quiet)
     signal.signal(signal.SIGTERM, _raise_interrupt)  # the same clean stop as Ctrl-C
-    from colmap_hartley.database import DatabaseError
-    from colmap_hartley.mapping import MappingError
-    from colmap_hartley.options import ConfigError
-    from colmap_hartley.pipeline import InitError
-
+    verbose = False
     try:
-        if args.command == "init":
-            return run_init(args)
-        raise AssertionError(args.command)
+        args = _build_parser().parse_args(argv)
+        verbose = args.verbose
+        _configure_logging(args.verbose, args.quiet)
+        # Again: importing pycolmap installs glog's handler, which would abort the process instead.
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+        from colmap_hartley.database import DatabaseError
+        from colmap_hartley.mapping import MappingError
+        from colmap_hartley.options import ConfigError
+        from colmap_hartley.pipeline import InitError
+
+        try:
+            return {"init": run_init, "calibrate": run_calibrate}[args.command](args)
+        except (InitError, DatabaseError, ConfigError, MappingError, FileNotFoundError, PermissionError) as exc:
+            if verbose:
+                raise
+            print(f"colmap-hartley: error: {exc}", file=sys.stderr)
+            return 1
     except KeyboardInterrupt:
         print("colmap-hartley: interrupted; the database is unchanged by the step that was running "
               "(writes are transactions; the backup is next to it)", file=sys.stderr)
         return 130
-    except (InitError, DatabaseError, ConfigError, MappingError, FileNotFoundError, PermissionError) as exc:
-        if args.verbose:
-            raise
-        print(f"colmap-hartley: error: {exc}", file=sys.stderr)
-        return 1
 
 
 if __name__ == "__main__":

@@ -31,8 +31,8 @@ import logging
 import math
 import os
 import sqlite3
-from contextlib import contextmanager
 from collections.abc import Iterable, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,6 +46,7 @@ __all__ = [
     "DatabaseError",
     "ImageRecord",
     "PairMatches",
+    "Snapshot",
     "TwoViewConfig",
     "backup_database",
     "check_database",
@@ -55,9 +56,11 @@ __all__ = [
     "principal_point",
     "read_images",
     "read_keypoints",
+    "read_snapshot",
     "read_verified_pairs",
     "share_camera",
     "upgrade_database",
+    "write_calibration",
     "write_focal_lengths",
 ]
 
@@ -394,7 +397,7 @@ def _matches_blob(rows: int, cols: int, data: bytes | None) -> np.ndarray:
 
 def read_verified_pairs(
     db_path: str | os.PathLike[str],
-    min_inliers: int = 15,
+    min_inliers: int,
     *,
     include_watermarks: bool = False,
 ) -> list[PairMatches]:
@@ -448,6 +451,24 @@ def read_verified_pairs(
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class Snapshot:
+    """What the stages after matching read of the database, read once: images (with their cameras),
+    keypoint positions and the verified pairs (see the readers for the conventions)."""
+
+    path: Path
+    images: dict[str, ImageRecord]
+    keypoints: dict[str, np.ndarray] = field(repr=False)
+    pairs: list[PairMatches] = field(repr=False)
+
+
+def read_snapshot(db_path: str | os.PathLike[str], *, min_matches: int) -> Snapshot:
+    """The database's images, keypoints and the pairs with at least `min_matches` verified matches."""
+    images = read_images(db_path)
+    return Snapshot(Path(db_path), images, read_keypoints(db_path, images),
+                    read_verified_pairs(db_path, min_inliers=min_matches))
+
+
 # --------------------------------------------------------------------------------------------
 # Writer
 
@@ -483,6 +504,35 @@ def _write_transaction(p: Path, timeout: float):
         conn.close()
 
 
+def _check_focals(focals: Mapping[object, float]) -> None:
+    for key, f in focals.items():
+        if not (isinstance(f, (int, float, np.floating, np.integer)) and math.isfinite(f) and f > 0):
+            raise ValueError(f"focal length for camera {key} must be a finite positive number, got {f!r}")
+
+
+def _write_focals(conn: sqlite3.Connection, p: Path, focals: Mapping[int, float], *, set_prior: bool,
+                  overwrite_priors: bool) -> list[int]:
+    """The UPDATEs of :func:`write_focal_lengths` inside an open transaction; returns the skipped ids."""
+    skipped: list[int] = []
+    for cam_id in sorted(int(c) for c in focals):
+        f = float(focals[cam_id])
+        row = conn.execute(
+            "SELECT model, params, prior_focal_length FROM cameras WHERE camera_id = ?", (cam_id,)
+        ).fetchone()
+        if row is None:
+            raise DatabaseError(f"camera id {cam_id} is not in database {p} (stale camera ids?)")
+        model_id, params_blob, prior = row
+        if prior and not overwrite_priors:
+            skipped.append(cam_id)
+            continue
+        blob = _encode_params(_model_name(model_id), np.frombuffer(params_blob or b"", dtype="<f8"), f)
+        conn.execute(
+            "UPDATE cameras SET params = ?, prior_focal_length = ? WHERE camera_id = ?",
+            (blob, 1 if (set_prior or prior) else 0, cam_id),
+        )
+    return skipped
+
+
 def write_focal_lengths(
     db_path: str | os.PathLike[str],
     focals: Mapping[int, float],
@@ -508,32 +558,73 @@ def write_focal_lengths(
     """
     p = Path(db_path)
     check_database(p)
-    for cam_id, f in focals.items():
-        if not (isinstance(f, (int, float, np.floating, np.integer)) and math.isfinite(f) and f > 0):
-            raise ValueError(f"focal length for camera {cam_id} must be a finite positive number, got {f!r}")
-    skipped: list[int] = []
+    _check_focals(focals)
     with _write_transaction(p, timeout) as conn:
-        for cam_id in sorted(int(c) for c in focals):
-            f = float(focals[cam_id])
-            row = conn.execute(
-                "SELECT model, params, prior_focal_length FROM cameras WHERE camera_id = ?", (cam_id,)
-            ).fetchone()
-            if row is None:
-                raise DatabaseError(f"camera id {cam_id} is not in database {p} (stale camera ids?)")
-            model_id, params_blob, prior = row
-            if prior and not overwrite_priors:
-                skipped.append(cam_id)
-                continue
-            model = _model_name(model_id)
-            blob = _encode_params(model, np.frombuffer(params_blob or b"", dtype="<f8"), f)
-            conn.execute(
-                "UPDATE cameras SET params = ?, prior_focal_length = ? WHERE camera_id = ?",
-                (blob, 1 if (set_prior or prior) else 0, cam_id),
-            )
+        skipped = _write_focals(conn, p, focals, set_prior=set_prior, overwrite_priors=overwrite_priors)
     if skipped:
         logger.info("kept the user's prior focal length of camera(s) %s", skipped)
     logger.info("wrote %d focal length(s) to %s", len(focals) - len(skipped), p)
     return skipped
+
+
+def _share_camera(conn: sqlite3.Connection, p: Path, names: list[str]) -> tuple[int, int]:
+    """The statements of :func:`share_camera` inside an open transaction: (camera id, cameras removed)."""
+    camera_sensor = int(pycolmap.SensorType.CAMERA.value)
+    rows = []
+    for name in names:
+        row = conn.execute(
+            "SELECT images.image_id, images.camera_id, cameras.model, cameras.width, cameras.height, "
+            "cameras.prior_focal_length FROM images JOIN cameras USING (camera_id) WHERE images.name = ?",
+            (name,),
+        ).fetchone()
+        if row is None:
+            raise DatabaseError(f"image {name!r} is not in database {p} (re-run feature extraction)")
+        rows.append(row)
+    target = rows[0][1]
+    if len({r[2:5] for r in rows}) != 1:
+        raise DatabaseError(
+            f"images to share one camera differ in camera model or size in {p} "
+            "(only images from one physical camera can share it)"
+        )
+    rig = conn.execute(
+        "SELECT rig_id FROM rigs WHERE ref_sensor_id = ? AND ref_sensor_type = ?", (target, camera_sensor)
+    ).fetchone()
+    if rig is None:
+        raise DatabaseError(f"camera {target} has no rig in {p} (open it once with COLMAP 4.x)")
+    (target_rig,) = rig
+    old_cameras = set()
+    for image_id, camera_id, *_ in rows:
+        if camera_id == target:
+            continue
+        frame = conn.execute(
+            "SELECT frame_id FROM frame_data WHERE data_id = ? AND sensor_type = ?", (image_id, camera_sensor)
+        ).fetchone()
+        if frame is None:
+            raise DatabaseError(f"image id {image_id} has no frame in {p} (open it once with COLMAP 4.x)")
+        (n_data,) = conn.execute("SELECT COUNT(*) FROM frame_data WHERE frame_id = ?", frame).fetchone()
+        if n_data != 1:
+            raise DatabaseError(f"image id {image_id} is part of a multi-sensor frame (rig) in {p}; not shared")
+        conn.execute("UPDATE images SET camera_id = ? WHERE image_id = ?", (target, image_id))
+        conn.execute(
+            "UPDATE frame_data SET sensor_id = ? WHERE data_id = ? AND sensor_type = ?",
+            (target, image_id, camera_sensor),
+        )
+        conn.execute("UPDATE frames SET rig_id = ? WHERE frame_id = ?", (target_rig, frame[0]))
+        old_cameras.add(camera_id)
+    for camera_id in sorted(old_cameras):
+        (still_used,) = conn.execute("SELECT COUNT(*) FROM images WHERE camera_id = ?", (camera_id,)).fetchone()
+        if still_used:
+            continue
+        for (rig_id,) in conn.execute(
+            "SELECT rig_id FROM rigs WHERE ref_sensor_id = ? AND ref_sensor_type = ?", (camera_id, camera_sensor)
+        ).fetchall():
+            (frames_left,) = conn.execute("SELECT COUNT(*) FROM frames WHERE rig_id = ?", (rig_id,)).fetchone()
+            (sensors,) = conn.execute("SELECT COUNT(*) FROM rig_sensors WHERE rig_id = ?", (rig_id,)).fetchone()
+            if frames_left == 0 and sensors == 0:
+                conn.execute("DELETE FROM rigs WHERE rig_id = ?", (rig_id,))
+        conn.execute("DELETE FROM cameras WHERE camera_id = ?", (camera_id,))
+    logger.info("%d image(s) now share camera %d (%d camera(s) removed)", len(names), target, len(old_cameras))
+    return int(target), len(old_cameras)
 
 
 def share_camera(
@@ -565,76 +656,45 @@ def share_camera(
     names = sorted(set(names))
     if not names:
         raise ValueError("share_camera needs at least one image name")
-    if focal is not None and not (math.isfinite(focal) and focal > 0):
-        raise ValueError(f"focal length must be a finite positive number, got {focal!r}")
-    camera_sensor = int(pycolmap.SensorType.CAMERA.value)
+    if focal is not None:
+        _check_focals({"shared": focal})
     with _write_transaction(p, timeout) as conn:
-        rows = []
-        for name in names:
-            row = conn.execute(
-                "SELECT images.image_id, images.camera_id, cameras.model, cameras.width, cameras.height, "
-                "cameras.prior_focal_length FROM images JOIN cameras USING (camera_id) WHERE images.name = ?",
-                (name,),
-            ).fetchone()
-            if row is None:
+        target, _ = _share_camera(conn, p, names)
+        if focal is not None and _write_focals(conn, p, {target: focal}, set_prior=set_prior,
+                                               overwrite_priors=False):
+            logger.warning("camera %d has a user prior focal length: keeping it, not %.1f", target, focal)
+    return target
+
+
+def write_calibration(
+    db_path: str | os.PathLike[str],
+    groups: Iterable[Iterable[str]],
+    focals: Mapping[str, float],
+    *,
+    timeout: float = 10.0,
+) -> tuple[list[int], dict[str, ImageRecord]]:
+    """The calibration stage's writes, in ONE transaction: each group of image names is moved onto
+    one camera (:func:`share_camera`), then the focal length of each named image (pixels) is written
+    into its camera (:func:`write_focal_lengths`, ``set_prior=False``; user priors are kept).
+
+    Returns (the camera ids whose user prior was kept, the images as they are now).
+    """
+    p = Path(db_path)
+    check_database(p)
+    _check_focals(focals)
+    with _write_transaction(p, timeout) as conn:
+        for group in groups:
+            names = sorted(set(group))
+            if len(names) > 1:
+                _share_camera(conn, p, names)
+        camera_of = dict(conn.execute("SELECT name, camera_id FROM images"))
+        by_camera = {}
+        for name, f in focals.items():
+            if name not in camera_of:
                 raise DatabaseError(f"image {name!r} is not in database {p} (re-run feature extraction)")
-            rows.append(row)
-        target = rows[0][1]
-        if len({r[2:5] for r in rows}) != 1:
-            raise DatabaseError(
-                f"images to share one camera differ in camera model or size in {p} "
-                "(only images from one physical camera can share it)"
-            )
-        rig = conn.execute(
-            "SELECT rig_id FROM rigs WHERE ref_sensor_id = ? AND ref_sensor_type = ?", (target, camera_sensor)
-        ).fetchone()
-        if rig is None:
-            raise DatabaseError(f"camera {target} has no rig in {p} (open it once with COLMAP 4.x)")
-        (target_rig,) = rig
-        old_cameras = set()
-        for image_id, camera_id, *_ in rows:
-            if camera_id == target:
-                continue
-            frame = conn.execute(
-                "SELECT frame_id FROM frame_data WHERE data_id = ? AND sensor_type = ?", (image_id, camera_sensor)
-            ).fetchone()
-            if frame is None:
-                raise DatabaseError(f"image id {image_id} has no frame in {p} (open it once with COLMAP 4.x)")
-            (n_data,) = conn.execute("SELECT COUNT(*) FROM frame_data WHERE frame_id = ?", frame).fetchone()
-            if n_data != 1:
-                raise DatabaseError(f"image id {image_id} is part of a multi-sensor frame (rig) in {p}; not shared")
-            conn.execute("UPDATE images SET camera_id = ? WHERE image_id = ?", (target, image_id))
-            conn.execute(
-                "UPDATE frame_data SET sensor_id = ? WHERE data_id = ? AND sensor_type = ?",
-                (target, image_id, camera_sensor),
-            )
-            conn.execute("UPDATE frames SET rig_id = ? WHERE frame_id = ?", (target_rig, frame[0]))
-            old_cameras.add(camera_id)
-        for camera_id in sorted(old_cameras):
-            (still_used,) = conn.execute(
-                "SELECT COUNT(*) FROM images WHERE camera_id = ?", (camera_id,)
-            ).fetchone()
-            if still_used:
-                continue
-            for (rig_id,) in conn.execute(
-                "SELECT rig_id FROM rigs WHERE ref_sensor_id = ? AND ref_sensor_type = ?", (camera_id, camera_sensor)
-            ).fetchall():
-                (frames_left,) = conn.execute("SELECT COUNT(*) FROM frames WHERE rig_id = ?", (rig_id,)).fetchone()
-                (sensors,) = conn.execute("SELECT COUNT(*) FROM rig_sensors WHERE rig_id = ?", (rig_id,)).fetchone()
-                if frames_left == 0 and sensors == 0:
-                    conn.execute("DELETE FROM rigs WHERE rig_id = ?", (rig_id,))
-            conn.execute("DELETE FROM cameras WHERE camera_id = ?", (camera_id,))
-        if focal is not None:
-            model_id, params_blob, prior = conn.execute(
-                "SELECT model, params, prior_focal_length FROM cameras WHERE camera_id = ?", (target,)
-            ).fetchone()
-            if prior:
-                logger.warning("camera %d has a user prior focal length: keeping it, not %.1f", target, focal)
-            else:
-                blob = _encode_params(_model_name(model_id), np.frombuffer(params_blob, dtype="<f8"), float(focal))
-                conn.execute(
-                    "UPDATE cameras SET params = ?, prior_focal_length = ? WHERE camera_id = ?",
-                    (blob, 1 if set_prior else 0, target),
-                )
-    logger.info("%d image(s) now share camera %d (%d camera(s) removed)", len(names), target, len(old_cameras))
-    return int(target)
+            by_camera[camera_of[name]] = f
+        skipped = _write_focals(conn, p, by_camera, set_prior=False, overwrite_priors=False)
+    if skipped:
+        logger.info("kept the user's prior focal length of camera(s) %s", skipped)
+    logger.info("wrote %d focal length(s) to %s", len(by_camera) - len(skipped), p)
+    return skipped, read_images(p)

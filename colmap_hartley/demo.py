@@ -27,6 +27,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from colmap_hartley import geometry
+
 logger = logging.getLogger(__name__)
 
 TRUTH_VERSION = 1
@@ -68,8 +70,7 @@ class CameraTruth:
     @property
     def K(self) -> np.ndarray:
         """The 3x3 calibration matrix."""
-        cx, cy = self.principal_point
-        return np.array([[self.focal, 0.0, cx], [0.0, self.focal, cy], [0.0, 0.0, 1.0]])
+        return geometry.intrinsics(self.focal, self.principal_point)
 
     @property
     def center(self) -> np.ndarray:
@@ -78,8 +79,7 @@ class CameraTruth:
 
     def project(self, points_world: np.ndarray) -> np.ndarray:
         """Project world points (N, 3) to pixels (N, 2) in COLMAP's convention."""
-        x = (np.asarray(points_world, float) @ self.R.T + self.t) @ self.K.T
-        return x[:, :2] / x[:, 2:3]
+        return geometry.project(self.K, np.asarray(points_world, float) @ self.R.T + self.t)
 
     def to_dict(self) -> dict:
         """JSON-serialisable form, as written to ``truth.json``."""
@@ -325,11 +325,6 @@ def _build_scene(rng: np.random.Generator) -> list[_Face]:
     return faces
 
 
-def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation matrix for ``angle`` radians about ``axis``."""
-    return cv2.Rodrigues(np.asarray(axis, float).reshape(3, 1) / np.linalg.norm(axis) * angle)[0]
-
-
 def _place_cameras(
     rng: np.random.Generator,
     num_images: int,
@@ -350,18 +345,14 @@ def _place_cameras(
         direction = np.array([np.sin(az) * np.cos(el), -np.cos(az) * np.cos(el), np.sin(el)])
         center = _SCENE_CENTRE + direction * _DISTANCE_PER_UNIT_FOCAL * focal_factors[i]
         # Exact look-at (camera z toward the centre, camera y pointing down in the world).
-        z = -direction
-        x = np.cross(z, [0.0, 0.0, 1.0])
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        R_look = np.stack([x, y, z])
+        R_look = geometry.look_at(center, center - direction, up=np.array([0.0, 0.0, 1.0]))
         # Turn the camera off the look-at so that the optical axes do not meet (non-degenerate F). A
         # random turn can still leave a pair nearly degenerate by chance, so draw a few candidates and
         # keep the one that is best conditioned against the cameras placed so far.
         best, best_score = None, -np.inf
         for _ in range(_PERTURB_CANDIDATES if perturb_deg[1] > 0 else 1):
             angle = np.radians(rng.uniform(*perturb_deg))
-            R = _rotation(rng.normal(size=3), angle) @ R_look if angle > 0 else R_look
+            R = _turned(R_look, rng.normal(size=3), angle) if angle > 0 else R_look
             cam = CameraTruth(
                 name=f"view_{i:02d}.png",
                 width=width,
@@ -376,6 +367,11 @@ def _place_cameras(
                 best, best_score = cam, score
         cameras.append(best)
     return cameras
+
+
+def _turned(R: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
+    """R turned by `angle` radians about `axis` (camera frame)."""
+    return geometry.rotation(axis / np.linalg.norm(axis) * angle) @ R
 
 
 def _pair_conditioning(cam1: CameraTruth, cam2: CameraTruth) -> float:

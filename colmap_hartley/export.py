@@ -27,6 +27,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from colmap_hartley import geometry
+from colmap_hartley.validation import check_fields
+
 if TYPE_CHECKING:  # the rendering child process must not pay for importing pycolmap
     import pycolmap
 
@@ -40,6 +43,16 @@ _FRUSTUM_COLOUR = (0.85, 0.1, 0.1)
 _VERTICAL_FOV_DEG = 45.0
 # The view looks down on the scene from this far above the horizon (a floor plan shows the layout).
 _ELEVATION_DEG = 45.0
+
+
+@dataclass(kw_only=True)
+class ExportOptions:
+    render: bool = True  # points.png; the PLY is always written
+    width: int = 1280
+    height: int = 960
+
+    def __post_init__(self):
+        check_fields(self, positive=("width", "height"))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -64,7 +77,9 @@ _PLY_HEADER = (
 def _write_points(xyz: np.ndarray, rgb: np.ndarray, path: Path) -> None:
     """Write points with uint8 colours as a binary PLY (the layout open3d writes and reads).
 
-    Written with numpy: importing open3d costs ~0.5 s, more than the rest of the export."""
+    Written with numpy: importing open3d costs ~0.5 s, more than the rest of the export.
+    pycolmap's ``Reconstruction.export_PLY`` is faster still (0.6 ms against 24 ms for 4.3k points)
+    but writes float32 coordinates (centimetres at 1e5 m from the origin) in its own point order."""
     vertex = np.empty(len(xyz), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"),
                                        ("red", "u1"), ("green", "u1"), ("blue", "u1")])
     for i, k in enumerate("xyz"):
@@ -353,12 +368,7 @@ def _render_legacy(
         params.intrinsic = o3d.camera.PinholeCameraIntrinsic(
             width, height, focal, focal, width / 2 - 0.5, height / 2 - 0.5
         )
-        z = view.target - view.eye
-        z /= np.linalg.norm(z)
-        x = np.cross(z, view.up)
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)  # image y points down
-        R = np.stack([x, y, z])
+        R = geometry.look_at(view.eye, view.target, view.up)
         extrinsic = np.eye(4)
         extrinsic[:3, :3] = R
         extrinsic[:3, 3] = -R @ view.eye

@@ -15,7 +15,7 @@ Conventions
 
 Status and conditioning
 -----------------------
-Every result carries a status (0 = ok; the codes are in `STATUS_NAMES`) and `conditioning`:
+Every result carries a `Status` (the batch functions return its code, 0 = ok) and `conditioning`:
 |p2^T G p1|, where G is F with the origin moved to the principal points, coordinates divided by
 `scale` (by default the mean distance of the principal points from the pixel origin: the
 half-diagonal of images whose principal point is the centre) and unit Frobenius norm, and p1 = p2 =
@@ -31,23 +31,38 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
-STATUS_OK = 0
-STATUS_INVALID = 1
-STATUS_NO_REAL_ROOT = 2
-STATUS_NEGATIVE_K2 = 3
-STATUS_DEGENERATE = 4
-STATUS_CHEIRALITY = 5
-STATUS_NAMES: dict[int, str] = {
-    STATUS_OK: "ok",
-    STATUS_INVALID: "invalid input",
-    STATUS_NO_REAL_ROOT: "no real root",
-    STATUS_NEGATIVE_K2: "k^2 negative",
-    STATUS_DEGENERATE: "degenerate: optical axes coplanar",
-    STATUS_CHEIRALITY: "no pose puts the points in front of both cameras",
-}
+from colmap_hartley import geometry
+
+
+class Status(StrEnum):
+    """Outcome of the solver for one F: the solver layer's whole vocabulary. The batch functions
+    return its `code` (int8 arrays); `Status.from_code` maps back."""
+
+    OK = "ok"
+    INVALID = "invalid input"  # NaN, inf, zero or rank-3 F, bad principal point or scale
+    NO_REAL_ROOT = "no real root"  # step 4: -a1 / a3 < 0
+    NEGATIVE_K2 = "k^2 negative"  # step 7: k1^2, k2^2 < 0
+    DEGENERATE = "degenerate: optical axes coplanar"
+    CHEIRALITY = "no pose puts the points in front of both cameras"
+
+    @property
+    def code(self) -> int:
+        return _CODES[self]
+
+    @classmethod
+    def from_code(cls, code) -> Status:
+        return _MEMBERS[int(code)]
+
+
+_MEMBERS = tuple(Status)
+_CODES = {m: i for i, m in enumerate(_MEMBERS)}
+# The codes as plain ints, for the batch arithmetic.
+STATUS_OK, STATUS_INVALID, STATUS_NO_REAL_ROOT, STATUS_NEGATIVE_K2, STATUS_DEGENERATE, STATUS_CHEIRALITY = range(6)
+STATUS_NAMES: dict[int, Status] = dict(enumerate(_MEMBERS))
 
 #: Below this conditioning the optical axes are coplanar to working precision (status degenerate).
 #: It only catches configurations that are degenerate up to round-off; the pipeline applies its own,
@@ -68,12 +83,12 @@ class FocalResult:
 
     f1: float
     f2: float
-    status: str
+    status: Status
     conditioning: float
 
     @property
     def ok(self) -> bool:
-        return self.status == STATUS_NAMES[STATUS_OK]
+        return self.status is Status.OK
 
 
 @dataclass(frozen=True)
@@ -88,14 +103,14 @@ class RelativePose:
     R: np.ndarray | None  # [3, 3]
     t: np.ndarray | None  # [3]
     points3D: np.ndarray | None  # [N, 3] in camera 1's frame
-    status: str
+    status: Status
     conditioning: float
     F: np.ndarray | None  # [3, 3] the fundamental matrix used, unit Frobenius norm
     in_front: np.ndarray | None = None  # [N] bool: the point has positive depth in both cameras
 
     @property
     def ok(self) -> bool:
-        return self.status == STATUS_NAMES[STATUS_OK]
+        return self.status is Status.OK
 
 
 
@@ -518,7 +533,7 @@ def focal_lengths(F, pp1, pp2, *, scale=None, min_conditioning: float = DEFAULT_
     (px1, py1), (px2, py2) = pp1[0].tolist(), pp2[0].tolist()
     f1, f2, status, cond = _focal_solve(tuple(F.ravel().tolist()), px1, py1, px2, py2, s, min_conditioning,
                                         refine, _FloatOps)
-    return FocalResult(f1, f2, STATUS_NAMES[status], cond)
+    return FocalResult(f1, f2, Status.from_code(status), cond)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -532,24 +547,8 @@ def _check_correspondences(x1, x2) -> tuple[np.ndarray, np.ndarray]:
     return x1, x2
 
 
-def _hartley_normalisation(x: np.ndarray) -> np.ndarray:
-    """Similarity T with T x: centroid at 0, mean distance sqrt(2) (Hartley, PAMI 1997)."""
-    c = x.mean(axis=0)
-    d = np.mean(np.linalg.norm(x - c, axis=1))
-    k = np.sqrt(2.0) / d if d > 0 else 1.0
-    return np.array([[k, 0.0, -k * c[0]], [0.0, k, -k * c[1]], [0.0, 0.0, 1.0]])
-
-
-def _linear_epipolar(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Least-squares Q of eq. (8)/(13) from N >= 8 homogeneous-normalised points, rank 2 enforced."""
-    a = np.column_stack([x2[:, [0]] * x1, x2[:, [0]], x2[:, [1]] * x1, x2[:, [1]], x1, np.ones(len(x1))])
-    Q = np.linalg.svd(a)[2][-1].reshape(3, 3)
-    u, d, vt = np.linalg.svd(Q)
-    return u @ np.diag([d[0], d[1], 0.0]) @ vt
-
-
 def fundamental_8point(x1, x2) -> np.ndarray:
-    """Step 1: F with x2^T F x1 = 0 by linear least squares on N >= 8 matches, in normalised
+    """Step 1: F with x2^T F x1 = 0 by linear least squares on N >= 8 matches (eq. 8), in normalised
     coordinates (Hartley 1997), rank 2 enforced, unit Frobenius norm. Raises ValueError on fewer
     than 8 matches or non-finite input."""
     x1, x2 = _check_correspondences(x1, x2)
@@ -557,10 +556,7 @@ def fundamental_8point(x1, x2) -> np.ndarray:
         raise ValueError(f"the linear fundamental matrix needs at least 8 matches, got {len(x1)}")
     if not (np.all(np.isfinite(x1)) and np.all(np.isfinite(x2))):
         raise ValueError("the matches contain NaN or inf")
-    T1, T2 = _hartley_normalisation(x1), _hartley_normalisation(x2)
-    h = lambda T, x: x @ T[:2, :2].T + T[:2, 2]  # noqa: E731
-    F = T2.T @ _linear_epipolar(h(T1, x1), h(T2, x2)) @ T1
-    return F / np.linalg.norm(F)
+    return geometry.eight_point(x1, x2)
 
 
 def _rays(K: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -615,13 +611,8 @@ def pose_from_essential(E: np.ndarray, y1: np.ndarray, y2: np.ndarray):
     return R, t, X, in_front
 
 
-def intrinsics(f: float, pp) -> np.ndarray:
-    """K = [[f, 0, px], [0, f, py], [0, 0, 1]]."""
-    return np.array([[f, 0.0, pp[0]], [0.0, f, pp[1]], [0.0, 0.0, 1.0]])
-
-
-def _failed(status: int, conditioning: float, F, f1=np.nan, f2=np.nan) -> RelativePose:
-    return RelativePose(f1, f2, None, None, None, STATUS_NAMES[status], conditioning, F)
+def _failed(status: Status, conditioning: float, F, f1=np.nan, f2=np.nan) -> RelativePose:
+    return RelativePose(f1, f2, None, None, None, status, conditioning, F)
 
 
 def pose_from_fundamental(F, K1, K2, x1, x2, *, conditioning: float = np.nan) -> RelativePose:
@@ -633,9 +624,9 @@ def pose_from_fundamental(F, K1, K2, x1, x2, *, conditioning: float = np.nan) ->
     pose = pose_from_essential(E / np.linalg.norm(E), y1, y2)
     f1, f2 = float(K1[0, 0]), float(K2[0, 0])
     if pose is None:
-        return _failed(STATUS_CHEIRALITY, conditioning, F, f1, f2)
+        return _failed(Status.CHEIRALITY, conditioning, F, f1, f2)
     R, t, X, in_front = pose
-    return RelativePose(f1, f2, R, t, X, "ok", conditioning, F, in_front)
+    return RelativePose(f1, f2, R, t, X, Status.OK, conditioning, F, in_front)
 
 
 def calibrated_relative_pose(x1, x2, K1, K2) -> RelativePose:
@@ -647,8 +638,8 @@ def calibrated_relative_pose(x1, x2, K1, K2) -> RelativePose:
     K1, K2 = np.asarray(K1, float), np.asarray(K2, float)
     y1, y2 = _rays(K1, x1), _rays(K2, x2)
     if len(x1) < 8 or not (np.all(np.isfinite(y1)) and np.all(np.isfinite(y2))):
-        return _failed(STATUS_INVALID, np.nan, None, float(K1[0, 0]), float(K2[0, 0]))
-    E = _linear_epipolar(y1[:, :2], y2[:, :2])
+        return _failed(Status.INVALID, np.nan, None, float(K1[0, 0]), float(K2[0, 0]))
+    E = geometry.eight_point(y1[:, :2], y2[:, :2])
     F = np.linalg.inv(K2).T @ E @ np.linalg.inv(K1)
     return pose_from_fundamental(F / np.linalg.norm(F), K1, K2, x1, x2)
 
@@ -662,11 +653,10 @@ def uncalibrated_relative_pose(x1, x2, pp1, pp2, *, scale=None,
     """
     x1, x2 = _check_correspondences(x1, x2)
     if len(x1) < 8 or not (np.all(np.isfinite(x1)) and np.all(np.isfinite(x2))):
-        return _failed(STATUS_INVALID, 0.0, None)
+        return _failed(Status.INVALID, 0.0, None)
     F = fundamental_8point(x1, x2)
     res = focal_lengths(F, pp1, pp2, scale=scale, min_conditioning=min_conditioning)
     if not res.ok:
-        code = next(k for k, v in STATUS_NAMES.items() if v == res.status)
-        return _failed(code, res.conditioning, F)
-    K1, K2 = intrinsics(res.f1, pp1), intrinsics(res.f2, pp2)
+        return _failed(res.status, res.conditioning, F)
+    K1, K2 = geometry.intrinsics(res.f1, pp1), geometry.intrinsics(res.f2, pp2)
     return pose_from_fundamental(F, K1, K2, x1, x2, conditioning=res.conditioning)

@@ -7,12 +7,52 @@ by a homography (a plane, or a camera that only rotated).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 
 import cv2
 import numpy as np
 
-from colmap_hartley import hartley
+from colmap_hartley import geometry, hartley
+from colmap_hartley.statuses import describe
+from colmap_hartley.validation import check_fields
+
+__all__ = ["InitialPairOptions", "SeedCandidate", "SeedChoice", "Verdict", "choose_seed", "evaluate_pair",
+           "homography_ratio"]
+
+
+@dataclass(kw_only=True)
+class InitialPairOptions:
+    min_inliers: int = 50
+    # Median triangulation angle (degrees) below which a pair is a poor seed. COLMAP asks 16 (then 4);
+    # forward-moving sequences have no such pair, and 1 degree was enough to seed lund.
+    min_triangulation_angle: float = 1.0
+    # A pair whose homography explains this fraction of F's inliers is (nearly) planar or a rotation.
+    max_homography_ratio: float = 0.85
+    # Two-view bundle adjustment refines the focal lengths only of a pair this well conditioned;
+    # with two views and noise it otherwise drifts (seen: 0.4-20 % at 0.5 px).
+    refine_focal_min_conditioning: float = 0.1
+    # Candidates: the pairs with the most inliers.
+    max_candidates: int = 40
+    # With two images the seed is the whole result: any sound pose beats no model (lund 01/02: 0.9
+    # degrees), so the bars are lower.
+    two_images_min_inliers: int = 15
+    two_images_min_triangulation_angle: float = 0.25
+
+    def __post_init__(self):
+        check_fields(self, positive=("min_inliers", "max_candidates", "two_images_min_inliers"),
+                     non_negative=("min_triangulation_angle", "refine_focal_min_conditioning",
+                                   "two_images_min_triangulation_angle"),
+                     fractions=("max_homography_ratio",))
+
+
+class Verdict(StrEnum):
+    OK = "ok"
+    NO_POSE = hartley.Status.CHEIRALITY.value  # E gave no pose with the points in front of both cameras
+    TOO_FEW_POINTS = "too few triangulated points"
+    SMALL_ANGLE = "triangulation angle too small"
+    PLANAR = "planar or pure rotation"
 
 
 @dataclass
@@ -28,7 +68,18 @@ class SeedCandidate:
     median_angle_deg: float
     homography_ratio: float
     score: float
-    verdict: str  # "ok" or why the pair is not a good seed
+    verdict: Verdict
+    detail: str = ""
+
+    @property
+    def verdict_text(self) -> str:
+        return describe(self.verdict, self.detail)
+
+
+@dataclass
+class SeedChoice:
+    seed: SeedCandidate | None  # the best candidate that passed, else None
+    candidates: list[SeedCandidate]  # every candidate evaluated, in the order evaluated
 
 
 def homography_ratio(x1: np.ndarray, x2: np.ndarray, max_error: float) -> float:
@@ -40,27 +91,23 @@ def homography_ratio(x1: np.ndarray, x2: np.ndarray, max_error: float) -> float:
 
 
 def _reprojection_errors(K1, K2, R, t, X, x1, x2) -> np.ndarray:
-    def proj(K, Xc):
-        p = Xc @ K.T
-        return p[:, :2] / p[:, 2:3]
-
     with np.errstate(divide="ignore", invalid="ignore"):
-        e1 = np.linalg.norm(proj(K1, X) - x1, axis=1)
-        e2 = np.linalg.norm(proj(K2, X @ R.T + t) - x2, axis=1)
+        e1 = np.linalg.norm(geometry.project(K1, X) - x1, axis=1)
+        e2 = np.linalg.norm(geometry.project(K2, X @ R.T + t) - x2, axis=1)
     return np.maximum(e1, e2)
 
 
 def evaluate_pair(name1: str, name2: str, F: np.ndarray, x1: np.ndarray, x2: np.ndarray,
                   idx1: np.ndarray, idx2: np.ndarray, K1: np.ndarray, K2: np.ndarray, *,
                   min_inliers: int, min_angle_deg: float, max_homography_ratio: float,
-                  max_error: float = 1.0, h_ratio: float | None = None) -> SeedCandidate:
+                  max_error: float, h_ratio: float | None = None) -> SeedCandidate:
     """Relative pose from E = K2^T F K1 (section 3.3, steps 8-10), points and the seed criteria.
 
     `h_ratio`: the pair's homography ratio when already known (else computed here)."""
     n = len(x1)
     pose = hartley.pose_from_fundamental(F, K1, K2, x1, x2)
     if not pose.ok:
-        return SeedCandidate(name1, name2, n, None, None, None, None, 0.0, 1.0, 0.0, pose.status)
+        return SeedCandidate(name1, name2, n, None, None, None, None, 0.0, 1.0, 0.0, Verdict.NO_POSE)
     X = pose.points3D
     err = _reprojection_errors(K1, K2, pose.R, pose.t, X, x1, x2)
     keep = pose.in_front & (err < 4.0 * max_error)
@@ -73,21 +120,47 @@ def evaluate_pair(name1: str, name2: str, F: np.ndarray, x1: np.ndarray, x2: np.
         h_ratio = homography_ratio(x1, x2, max_error)
     kept = int(keep.sum())
     if kept < min_inliers:
-        verdict = f"too few triangulated points ({kept} < {min_inliers})"
+        verdict, detail = Verdict.TOO_FEW_POINTS, f"({kept} < {min_inliers})"
     elif median_angle < min_angle_deg:
-        verdict = f"triangulation angle too small ({median_angle:.2f} < {min_angle_deg} deg)"
+        verdict, detail = Verdict.SMALL_ANGLE, f"({median_angle:.2f} < {min_angle_deg} deg)"
     elif h_ratio > max_homography_ratio:
-        verdict = f"planar or pure rotation ({h_ratio:.0%} of inliers fit a homography)"
+        verdict, detail = Verdict.PLANAR, f"({h_ratio:.0%} of inliers fit a homography)"
     else:
-        verdict = "ok"
+        verdict, detail = Verdict.OK, ""
     # Points count, and the angle more: depth error grows as 1/angle, so up to ~8 degrees the angle
     # is weighed squared (beyond, matching gets harder, not better).
-    score = kept * min(median_angle / 8.0, 1.0) ** 2 * (1.0 - h_ratio) if verdict == "ok" else 0.0
+    score = kept * min(median_angle / 8.0, 1.0) ** 2 * (1.0 - h_ratio) if verdict is Verdict.OK else 0.0
     return SeedCandidate(name1, name2, n, pose.R, pose.t, X[keep], np.asarray(idx1)[keep],
-                         np.asarray(idx2)[keep], median_angle, h_ratio, float(score), verdict)
+                         np.asarray(idx2)[keep], median_angle, h_ratio, float(score), verdict, detail)
 
 
-def choose(candidates: list[SeedCandidate]) -> SeedCandidate | None:
-    """The best-scoring candidate that passed, else None."""
-    good = [c for c in candidates if c.verdict == "ok"]
-    return max(good, key=lambda c: c.score) if good else None
+def choose_seed(pairs: Sequence, focal_of: Callable[[str], float | None], pp_of: Callable[[str], tuple],
+                default_focal_of: Callable[[str], float], num_images: int, options: InitialPairOptions,
+                max_error: float) -> SeedChoice:
+    """The best seed among the `max_candidates` pairs with the most inliers.
+
+    `pairs` hold name1, name2, F, x1, x2, idx1, idx2 and homography_ratio (`pairs.PairGeometry`).
+    Unknown focal lengths (`focal_of` None) take COLMAP's default guess and halve the pair's score
+    each: a known calibration is worth more than a few more points, but not more than a usable
+    triangulation angle (sacre_coeur: the only pair of known focal lengths had a 1-degree angle and
+    gave a worse model than a 2-degree pair of guesses)."""
+    min_inliers, min_angle = options.min_inliers, options.min_triangulation_angle
+    if num_images == 2:
+        min_inliers = min(min_inliers, options.two_images_min_inliers)
+        min_angle = min(min_angle, options.two_images_min_triangulation_angle)
+
+    def focal(name):
+        f = focal_of(name)
+        return f if f is not None else default_focal_of(name)
+
+    evaluated = []
+    for p in sorted(pairs, key=lambda p: -len(p.x1))[:options.max_candidates]:
+        K1 = geometry.intrinsics(focal(p.name1), pp_of(p.name1))
+        K2 = geometry.intrinsics(focal(p.name2), pp_of(p.name2))
+        cand = evaluate_pair(p.name1, p.name2, p.F, p.x1, p.x2, p.idx1, p.idx2, K1, K2, min_inliers=min_inliers,
+                             min_angle_deg=min_angle, max_homography_ratio=options.max_homography_ratio,
+                             max_error=max_error, h_ratio=p.homography_ratio)
+        cand.score *= 0.5 ** sum(focal_of(n) is None for n in (p.name1, p.name2))
+        evaluated.append(cand)
+    good = [c for c in evaluated if c.verdict is Verdict.OK]
+    return SeedChoice(max(good, key=lambda c: c.score) if good else None, evaluated)

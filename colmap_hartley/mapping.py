@@ -38,28 +38,62 @@ from __future__ import annotations
 import logging
 import os
 import shutil
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 import pycolmap
+from tqdm import tqdm
 
-from .database import DatabaseError, check_database, read_images, read_keypoints
+from colmap_hartley.database import DatabaseError, ImageRecord, read_images, read_keypoints
+from colmap_hartley.validation import check_fields
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "Mapper",
     "MappingError",
+    "MappingOptions",
+    "MappingResult",
     "build_two_view_reconstruction",
     "continue_incremental",
     "global_mapping",
     "incremental_options",
+    "run_mapping",
     "write_reconstruction",
 ]
 
 
 class MappingError(RuntimeError):
     """A reconstruction step could not produce a usable model; ``str(err)`` says why."""
+
+
+class Mapper(StrEnum):
+    INCREMENTAL = "incremental"  # COLMAP's incremental mapper, continued from our two-view model
+    GLOBAL = "global"  # COLMAP's global mapper (GLOMAP) from our calibration
+
+
+@dataclass(kw_only=True)
+class MappingOptions:
+    mapper: Mapper = Mapper.INCREMENTAL
+    # COLMAP's defaults are 30 and 10; forward-moving phone sequences need the lower values (field.md).
+    abs_pose_min_num_inliers: int = 15
+    min_model_size: int = 3
+    refine_focal_length: bool = True
+    multiple_models: bool = True
+    # COLMAP's smallest triangulation angle (degrees). When the first mapping leaves more than
+    # `retry_unregistered` of the images out, it is run again with `relaxed_tri_angle` (a camera
+    # moving forward sees its points at fractions of a degree), then with COLMAP choosing its own
+    # seed pair from our calibration; the most complete model wins.
+    min_tri_angle: float = 1.5
+    relaxed_tri_angle: float = 0.5
+    retry_unregistered: float = 0.0
+
+    def __post_init__(self):
+        check_fields(self, positive=("abs_pose_min_num_inliers", "min_model_size", "min_tri_angle",
+                                     "relaxed_tri_angle"), fractions=("retry_unregistered",))
 
 
 def _rigid(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
@@ -70,7 +104,8 @@ def _rigid(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
     return pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
 
 
-def _db_camera_rig_frame(db: pycolmap.Database, image_id: int) -> tuple[pycolmap.Image, pycolmap.Camera, pycolmap.Rig, pycolmap.Frame]:
+def _db_camera_rig_frame(db: pycolmap.Database,
+                         image_id: int) -> tuple[pycolmap.Image, pycolmap.Camera, pycolmap.Rig, pycolmap.Frame]:
     """Database objects of one image; only trivial rigs (one camera, one image per frame)."""
     image = db.read_image(image_id)
     camera = db.read_camera(image.camera_id)
@@ -101,6 +136,8 @@ def build_two_view_reconstruction(
     max_num_iterations: int = 100,
     num_threads: int = 1,
     max_point_error: float = 4.0,
+    images: Mapping[str, ImageRecord] | None = None,
+    keypoints: Mapping[str, np.ndarray] | None = None,
 ) -> pycolmap.Reconstruction:
     """A two-image COLMAP model in the camera-1 frame, bundle-adjusted.
 
@@ -116,9 +153,9 @@ def build_two_view_reconstruction(
     principal points stay fixed, as do extra (distortion) parameters unless
     ``refine_extra_params``. Camera 1 stays at the origin; the scale is fixed by one coordinate
     of camera 2's translation, so ``|t|`` is preserved up to the refinement of its direction.
+    ``images`` and ``keypoints`` are the database's as read (a snapshot), read here if not given.
     Raises :class:`MappingError` if the solver reports an unusable solution.
     """
-    check_database(db_path)
     if name1 == name2:
         raise ValueError("the two images must differ")
     points3D = np.asarray(points3D, dtype=np.float64).reshape(-1, 3)
@@ -131,11 +168,12 @@ def build_two_view_reconstruction(
             raise ValueError(f"focal lengths must be finite and positive, got {f!r}")
     cam2_from_cam1 = _rigid(R, t)
 
-    records = read_images(db_path)
+    records = read_images(db_path) if images is None else images
     for name in (name1, name2):
         if name not in records:
             raise DatabaseError(f"image {name!r} is not in database {db_path} (wrong image name?)")
-    keypoints = read_keypoints(db_path, [name1, name2])
+    if keypoints is None:
+        keypoints = read_keypoints(db_path, [name1, name2])
     for name, idx in ((name1, idx1), (name2, idx2)):
         if len(idx) and (idx.min() < 0 or idx.max() >= len(keypoints[name])):
             raise ValueError(f"keypoint index out of range for {name!r} ({len(keypoints[name])} keypoints)")
@@ -236,31 +274,22 @@ def _seed_everything(seed: int | None) -> int:
 
 
 def incremental_options(
+    options: MappingOptions | None,
     *,
-    num_threads: int = 1,
-    seed: int | None = 0,
-    abs_pose_min_num_inliers: int = 30,
-    min_model_size: int = 10,
-    min_num_matches: int = 15,
-    refine_focal_length: bool = True,
-    refine_extra_params: bool = True,
+    num_threads: int,
+    seed: int | None,
     constant_camera_ids: Iterable[int] = (),
-    multiple_models: bool = True,
-    init_min_tri_angle: float | None = None,
-    init_max_forward_motion: float | None = None,
-    init_min_num_inliers: int | None = None,
     min_tri_angle: float | None = None,
     image_names: Iterable[str] = (),
 ) -> pycolmap.IncrementalPipelineOptions:
     """``IncrementalPipelineOptions`` with the knobs that decide forward-motion sets like ``lund``.
 
-    COLMAP defaults are kept unless given: ``abs_pose_min_num_inliers`` 30 (lund needed 15),
-    ``min_model_size`` 10 (lund needed 3). ``refine_focal_length=False`` keeps every focal fixed
-    in bundle adjustment AND in absolute-pose estimation (no P4Pf); ``constant_camera_ids``
-    keeps only those cameras' intrinsics fixed. ``init_*`` relax COLMAP's own initial-pair rules
-    (only relevant when it has to find a new seed pair, e.g. for a second model).
-    ``min_tri_angle`` (degrees; COLMAP 1.5) is the smallest angle at which points are triangulated
-    and kept.
+    ``options`` None keeps COLMAP's own defaults (only threads and seeds are set). Otherwise:
+    ``abs_pose_min_num_inliers``, ``min_model_size``, ``multiple_models``, and
+    ``refine_focal_length`` (False keeps every focal fixed in bundle adjustment AND in
+    absolute-pose estimation: no P4Pf); ``min_tri_angle`` (degrees, default the options') is the
+    smallest angle at which points are triangulated and kept. ``constant_camera_ids`` keeps those
+    cameras' intrinsics fixed; ``image_names`` restricts mapping to these images.
     """
     o = pycolmap.IncrementalPipelineOptions()
     o.num_threads = num_threads
@@ -269,27 +298,20 @@ def incremental_options(
     o.random_seed = s
     o.mapper.random_seed = s
     o.triangulation.random_seed = s
-    o.min_model_size = min_model_size
-    o.min_num_matches = min_num_matches
-    o.multiple_models = multiple_models
-    o.mapper.abs_pose_min_num_inliers = abs_pose_min_num_inliers
-    o.ba_refine_focal_length = refine_focal_length
-    o.mapper.abs_pose_refine_focal_length = refine_focal_length
-    o.ba_refine_extra_params = refine_extra_params
-    o.mapper.abs_pose_refine_extra_params = refine_extra_params
-    o.ba_refine_principal_point = False
     o.constant_cameras = set(int(c) for c in constant_camera_ids)
-    if init_min_tri_angle is not None:
-        o.mapper.init_min_tri_angle = init_min_tri_angle
-    if init_max_forward_motion is not None:
-        o.mapper.init_max_forward_motion = init_max_forward_motion
-    if init_min_num_inliers is not None:
-        o.mapper.init_min_num_inliers = init_min_num_inliers
-    if min_tri_angle is not None:
-        # Triangulating and keeping points seen at small angles: what forward motion offers.
-        o.triangulation.min_angle = min_tri_angle
-        o.mapper.filter_min_tri_angle = min_tri_angle
     o.image_names = list(image_names)
+    if options is None:
+        return o
+    o.min_model_size = options.min_model_size
+    o.multiple_models = options.multiple_models
+    o.mapper.abs_pose_min_num_inliers = options.abs_pose_min_num_inliers
+    o.ba_refine_focal_length = options.refine_focal_length
+    o.mapper.abs_pose_refine_focal_length = options.refine_focal_length
+    o.ba_refine_principal_point = False
+    # Triangulating and keeping points seen at small angles: what forward motion offers.
+    angle = options.min_tri_angle if min_tri_angle is None else min_tri_angle
+    o.triangulation.min_angle = angle
+    o.mapper.filter_min_tri_angle = angle
     return o
 
 
@@ -298,24 +320,20 @@ def continue_incremental(
     image_path: str | os.PathLike[str],
     init_dir: str | os.PathLike[str],
     output_dir: str | os.PathLike[str],
+    options: pycolmap.IncrementalPipelineOptions,
     *,
-    options: pycolmap.IncrementalPipelineOptions | None = None,
     on_image_registered: Callable[[], None] | None = None,
     overwrite: bool = False,
-    **option_kwargs: object,
 ) -> dict[int, pycolmap.Reconstruction]:
     """Continue COLMAP's incremental mapper from the model in ``init_dir``; models go to ``output_dir/<i>``.
 
-    ``options`` is a ready ``IncrementalPipelineOptions``; otherwise ``option_kwargs`` go to
-    :func:`incremental_options` (``abs_pose_min_num_inliers``, ``min_model_size``,
-    ``refine_focal_length``, ``constant_camera_ids``, ``num_threads``, ``seed``, ...).
-    ``on_image_registered()`` is called (no arguments, on COLMAP's thread) after each newly
-    registered image, e.g. to advance a tqdm bar. Model 0 is the one grown from ``init_dir``;
-    with ``multiple_models`` COLMAP may add further models from seeds it picks itself.
+    ``options``: see :func:`incremental_options`. ``on_image_registered()`` is called (no arguments,
+    on COLMAP's thread) after each newly registered image, e.g. to advance a tqdm bar. Model 0 is
+    the one grown from ``init_dir``; with ``multiple_models`` COLMAP may add further models from
+    seeds it picks itself.
     ``output_dir`` must not contain models already unless ``overwrite``. Returns {} if COLMAP
     produced nothing.
     """
-    check_database(db_path)
     init = Path(init_dir)
     if not (init / "images.bin").exists() and not (init / "images.txt").exists():
         raise MappingError(f"no COLMAP model in {init} (write the two-view model there first)")
@@ -327,12 +345,7 @@ def continue_incremental(
             if child.is_dir() and child.name.isdigit():
                 shutil.rmtree(child)
     out.mkdir(parents=True, exist_ok=True)
-    if options is None:
-        options = incremental_options(**option_kwargs)  # type: ignore[arg-type]
-    elif option_kwargs:
-        raise TypeError("pass either options= or option keywords, not both")
-    else:
-        _seed_everything(options.random_seed)
+    _seed_everything(options.random_seed)
     # Continuing from input_path, COLMAP writes only model 0, straight into its output path
     # (no sub-folders); the other models are written here.
     models = pycolmap.incremental_mapping(
@@ -361,7 +374,6 @@ def incremental_from_scratch(
 ) -> dict[int, pycolmap.Reconstruction]:
     """COLMAP's incremental mapper choosing its own seed pair, from the intrinsics in the database;
     models go to ``output_dir/<i>``."""
-    check_database(db_path)
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     _seed_everything(options.random_seed)
@@ -377,48 +389,122 @@ def global_mapping(
     db_path: str | os.PathLike[str],
     image_path: str | os.PathLike[str],
     output_dir: str | os.PathLike[str],
+    options: MappingOptions | None,
     *,
-    num_threads: int = 1,
-    seed: int | None = 0,
-    refine_focal_length: bool = True,
-    min_model_size: int = 3,
-    min_num_matches: int = 15,
+    num_threads: int,
+    seed: int | None,
     image_names: Iterable[str] = (),
-    options: pycolmap.GlobalPipelineOptions | None = None,
 ) -> dict[int, pycolmap.Reconstruction]:
     """COLMAP 4.2.1's global mapper (GLOMAP) from the intrinsics currently in the database.
 
-    Write the focal lengths first (:func:`colmap_hartley.database.write_focal_lengths`, with
-    ``set_prior=True`` so that the global mapper treats them as priors; it does not estimate
-    focal lengths itself). ``refine_focal_length=False`` keeps them fixed in its bundle
-    adjustment. Models go to ``output_dir/<i>``; returns {} when it failed.
+    It does not estimate focal lengths itself: write them into the database first. Focal lengths
+    are refined in its bundle adjustment unless ``options.refine_focal_length`` is False;
+    ``options`` None keeps COLMAP's defaults (only threads and seeds are set). Models go to
+    ``output_dir/<i>``; returns {} when it failed.
     """
-    check_database(db_path)
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    if options is None:
-        options = pycolmap.GlobalPipelineOptions()
-        options.num_threads = num_threads
-        options.mapper.num_threads = num_threads
-        s = _seed_everything(seed)
-        options.random_seed = s
-        options.mapper.random_seed = s
-        options.mapper.rotation_averaging.random_seed = s
-        options.mapper.global_positioning.random_seed = s
-        options.mapper.retriangulation.random_seed = s
-        options.mapper.global_positioning.use_gpu = False
-        options.mapper.bundle_adjustment.ceres.use_gpu = False
-        options.mapper.bundle_adjustment.refine_focal_length = refine_focal_length
-        options.min_model_size = min_model_size
-        options.min_num_matches = min_num_matches
-        options.image_names = list(image_names)
-    else:
-        _seed_everything(options.random_seed)
-    models = pycolmap.global_mapping(str(db_path), str(image_path), str(out), options)
+    o = pycolmap.GlobalPipelineOptions()
+    o.num_threads = num_threads
+    o.mapper.num_threads = num_threads
+    s = _seed_everything(seed)
+    o.random_seed = s
+    o.mapper.random_seed = s
+    o.mapper.rotation_averaging.random_seed = s
+    o.mapper.global_positioning.random_seed = s
+    o.mapper.retriangulation.random_seed = s
+    o.mapper.global_positioning.use_gpu = False
+    o.mapper.bundle_adjustment.ceres.use_gpu = False
+    o.image_names = list(image_names)
+    if options is not None:
+        o.mapper.bundle_adjustment.refine_focal_length = options.refine_focal_length
+        o.min_model_size = options.min_model_size
+    models = pycolmap.global_mapping(str(db_path), str(image_path), str(out), o)
     for idx, rec in models.items():
         logger.info("global model %d: %d/%d images registered, %d points",
                     idx, rec.num_reg_images(), rec.num_images(), rec.num_points3D())
     return dict(models)
+
+
+@dataclass
+class MappingResult:
+    """The models of the mapping stage (written to OUTPUT/sparse/<i>) and how they were obtained."""
+
+    models: dict[int, pycolmap.Reconstruction]
+    attempts: list[tuple[str, int]] = field(default_factory=list)  # (what was tried, images registered)
+
+    @property
+    def best(self) -> pycolmap.Reconstruction | None:
+        """The model with the most registered images."""
+        return max(self.models.values(), key=lambda m: m.num_reg_images(), default=None)
+
+
+def _quality(models: Mapping[int, pycolmap.Reconstruction]) -> tuple:
+    best = max(models.values(), key=lambda m: m.num_reg_images(), default=None)
+    if best is None:
+        return (0, 0.0)
+    return (best.num_reg_images(), -(best.compute_mean_reprojection_error() or 0.0))
+
+
+def run_mapping(db_path: Path, image_dir: Path, output: Path, init_rec: pycolmap.Reconstruction | None,
+                images: Mapping[str, ImageRecord], options: MappingOptions, *, num_threads: int, seed: int,
+                progress: bool = False) -> MappingResult:
+    """The mapping stage: continue from the two-view model (OUTPUT/init) into OUTPUT/sparse/<i>.
+
+    With two images the two-view model is the reconstruction (COLMAP itself gives none there).
+    Incremental: our seed first; when images are left out, the same with points triangulated from
+    smaller angles (forward motion), then COLMAP choosing its own seed from our calibration; the
+    most complete model wins. Cameras with a user prior keep their intrinsics fixed.
+    """
+    sparse = output / "sparse"
+    if len(images) == 2:
+        write_reconstruction(init_rec, sparse / "0")
+        return MappingResult({0: init_rec}, [("two-view model", init_rec.num_reg_images())])
+    if options.mapper is Mapper.GLOBAL:
+        models = global_mapping(db_path, image_dir, sparse, options, num_threads=num_threads, seed=seed)
+        return MappingResult(models, [("global mapper", _quality(models)[0])])
+    constant = sorted({r.camera_id for r in images.values() if r.has_prior_focal_length})
+
+    def attempt(name: str, out: Path, tri_angle: float, own_seed: bool) -> dict:
+        inc = incremental_options(options, num_threads=num_threads, seed=seed, constant_camera_ids=constant,
+                                  min_tri_angle=tri_angle)
+        bar = tqdm(total=len(images), initial=2 if own_seed else 0, desc=f"mapping ({name})", unit="image",
+                   disable=not progress)
+        try:
+            if own_seed:
+                return continue_incremental(db_path, image_dir, output / "init", out, inc,
+                                            on_image_registered=lambda: bar.update(1), overwrite=True)
+            return incremental_from_scratch(db_path, image_dir, out, options=inc,
+                                            on_image_registered=lambda: bar.update(1))
+        finally:
+            bar.close()
+
+    attempts = []
+    if init_rec is not None:
+        attempts.append(("seed", options.min_tri_angle, True))
+        if options.relaxed_tri_angle < options.min_tri_angle:
+            attempts.append(("seed, small angles", options.relaxed_tri_angle, True))
+    attempts.append(("COLMAP's seed", options.min_tri_angle, False))
+    result, best_dir = MappingResult({}), None
+    for i, (name, tri, own) in enumerate(attempts):
+        if i and _quality(result.models)[0] > (1.0 - options.retry_unregistered) * len(images) - 1e-9:
+            break
+        if i:
+            logger.info("%d of %d images registered: mapping again (%s)", _quality(result.models)[0],
+                        len(images), name)
+        out = sparse if i == 0 else output / f"sparse-try{i}"
+        models = attempt(name, out, tri, own)
+        result.attempts.append((name, _quality(models)[0]))
+        if _quality(models) > _quality(result.models):
+            if best_dir is not None and best_dir != out:
+                shutil.rmtree(best_dir, ignore_errors=True)
+            result.models, best_dir = models, out
+        else:
+            shutil.rmtree(out, ignore_errors=True)
+    if best_dir is not None and best_dir != sparse:
+        shutil.rmtree(sparse, ignore_errors=True)
+        best_dir.rename(sparse)
+    return result
 
 
 def model_summary(rec: pycolmap.Reconstruction) -> dict:

@@ -12,6 +12,9 @@ from typing import Literal
 
 import numpy as np
 
+from colmap_hartley.geometry import intrinsics, project, rotation, skew
+from colmap_hartley.geometry import look_at as geometry_look_at
+
 Kind = Literal["general", "axes_intersect", "parallel_axes", "forward"]
 KINDS: tuple[Kind, ...] = ("general", "axes_intersect", "parallel_axes", "forward")
 
@@ -51,16 +54,6 @@ class TwoViewScene:
         return self.K2[:2, 2].copy()
 
 
-def intrinsics(f: float, pp: np.ndarray) -> np.ndarray:
-    """K = [[f, 0, px], [0, f, py], [0, 0, 1]] (square pixels, no skew)."""
-    return np.array([[f, 0.0, pp[0]], [0.0, f, pp[1]], [0.0, 0.0, 1.0]])
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """[v]_x, so that skew(v) @ w == cross(v, w)."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def fundamental_from_pose(K1: np.ndarray, K2: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """F = K2^-T [t]_x R K1^-1 for X2 = R X1 + t, scaled to unit Frobenius norm."""
     F = np.linalg.inv(K2).T @ skew(t) @ R @ np.linalg.inv(K1)
@@ -68,28 +61,16 @@ def fundamental_from_pose(K1: np.ndarray, K2: np.ndarray, R: np.ndarray, t: np.n
 
 
 def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues' rotation matrix for a rotation of `angle` radians about `axis`."""
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    S = skew(a)
-    return np.eye(3) + np.sin(angle) * S + (1.0 - np.cos(angle)) * (S @ S)
+    """The rotation of `angle` radians about `axis`."""
+    return rotation(np.asarray(axis, float) / np.linalg.norm(axis) * angle)
 
 
 def look_at(centre: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
-    """Rotation cam_from_world of a camera at `centre` whose optical axis (+z) points at `target`."""
+    """Rotation cam_from_world of a camera at `centre` whose optical axis (+z) points at `target`,
+    image y along world +y where it can (else +x), turned by `roll` about its axis."""
     z = np.asarray(target, float) - centre
-    z /= np.linalg.norm(z)
-    helper = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])  # rows are the camera axes in world coordinates
-    return rotation_about(np.array([0.0, 0.0, 1.0]), roll) @ R
-
-
-def project(K: np.ndarray, X_cam: np.ndarray) -> np.ndarray:
-    """Pixels of camera-frame points X_cam [N, 3]."""
-    x = X_cam @ K.T
-    return x[:, :2] / x[:, 2:3]
+    down = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 * np.linalg.norm(z) else np.array([1.0, 0.0, 0.0])
+    return rotation_about(np.array([0.0, 0.0, 1.0]), roll) @ geometry_look_at(centre, target, -down)
 
 
 def _random_camera(rng: np.random.Generator, focal_range: tuple[float, float], pp_offset: float):

@@ -5,10 +5,9 @@ For every SET_DIR (a folder with images/ and gt.json, see /work/shared/datasets/
 repeat, both methods run on the same images in the same invocation, interleaved (ours, plain; then
 plain, ours; ...), each in a fresh child process with a fresh database under /tmp:
 
-* ours   `pipeline.init(db, image_path=..., output=..., options=InitOptions())` with the variant's
-         feature options; `features.ensure_features` / `ensure_matches` are wrapped with timers so that
-         the prepare stage is split into extract / match / rest. The PNG render of the export stage is
-         off unless --render (plain COLMAP has no counterpart; the PLY is still written).
+* ours   `pipeline.init(db, image_path=..., output=..., options=...)` with the variant's feature
+         options; the stage timings (wall and CPU) are the report's own. The PNG render of the export
+         stage is off unless --render (plain COLMAP has no counterpart; the PLY is still written).
 * plain  pycolmap with its defaults: `extract_features` (CameraMode.AUTO, first_octave -1, 8192
          features), `match_exhaustive`, `incremental_mapping`. Only num_threads and the random seeds
          are set (the same values for both methods).
@@ -30,7 +29,6 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import shutil
@@ -141,64 +139,26 @@ def run_ours(set_dir: Path, work: Path, threads: int, seed: int, feats: dict, re
 
     import pycolmap
 
-    from colmap_hartley import features, pipeline
-    from colmap_hartley.options import InitOptions
+    from colmap_hartley import pipeline
+    from colmap_hartley.options import load_options
 
     logging.basicConfig(level=logging.WARNING)
     pycolmap.logging.minloglevel = 2
-    sub, cpu = {}, {}
-
-    def timed(name, fn):
-        def wrapper(*a, **k):
-            t0, c0 = time.perf_counter(), time.process_time()
-            try:
-                return fn(*a, **k)
-            finally:
-                sub[name] = sub.get(name, 0.0) + time.perf_counter() - t0
-                cpu[name] = cpu.get(name, 0.0) + time.process_time() - c0
-        return wrapper
-
-    orig_stage = pipeline.Timings.stage
-
-    @contextlib.contextmanager
-    def stage(self, name):  # the pipeline's own stage timer, plus the process CPU time of the stage
-        c0 = time.process_time()
-        try:
-            with orig_stage(self, name):
-                yield
-        finally:
-            cpu[name] = time.process_time() - c0
-
-    pipeline.Timings.stage = stage
-
-    features.ensure_features = timed("extract", features.ensure_features)
-    features.ensure_matches = timed("match", features.ensure_matches)
-    opts = InitOptions()
-    opts.num_threads = threads
-    opts.seed = seed
-    opts.export.render = render
-    for k, v in feats.items():
-        setattr(opts.features, k, v)
+    opts = load_options(overrides={"num_threads": threads, "seed": seed, "export": {"render": render},
+                                   "features": feats})
     db = work / "database.db"
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0 = time.perf_counter()
     rep = pipeline.init(db, image_path=set_dir / "images", output=work / "out", options=opts, progress=False)
-    wall, cpu_total = time.perf_counter() - t0, time.process_time() - c0
-    t = dict(rep["timings_s"])
-    cpu["prepare_rest"] = cpu["prepare"] - cpu.get("extract", 0.0) - cpu.get("match", 0.0)
-    cpu = {k: cpu.get(k, 0.0) for k in ("extract", "match", "prepare_rest", "pairs", "calibrate", "seed", "write",
-                                         "map", "export")}
-    cpu["total"] = cpu_total
-    st = {"extract": sub.get("extract", 0.0), "match": sub.get("match", 0.0),
-          "prepare_rest": t["prepare"] - sub.get("extract", 0.0) - sub.get("match", 0.0)}
-    for k in ("pairs", "calibrate", "seed", "write", "map", "export"):
-        st[k] = t.get(k, 0.0)
-    st["total"] = t["total"]
-    st["wall"] = wall
-    imgs = rep["images"]
-    return {"timings": st, "cpu": cpu, "registered": rep["registered_images"], "num_models": len(rep["models"]),
-            "focal_init": {n: v["focal_init"] for n, v in imgs.items() if v["focal_init"] is not None},
-            "focal_final": {n: v["focal_final"] for n, v in imgs.items() if v["focal_final"] is not None},
-            "focal_status": {n: v["focal_status"] for n, v in imgs.items()},
+    wall = time.perf_counter() - t0
+    stages = ("extract", "match", "prepare", "read", "pairs", "calibrate", "seed", "write", "map", "export")
+    st = {k: rep.timings_s.get(k, 0.0) for k in stages}
+    st["total"], st["wall"] = rep.timings_s["total"], wall
+    cpu = {k: rep.cpu_s.get(k, 0.0) for k in (*stages, "total")}
+    imgs = rep.images
+    return {"timings": st, "cpu": cpu, "registered": rep.registered_images, "num_models": len(rep.models),
+            "focal_init": {n: v.focal_init for n, v in imgs.items() if v.focal_init is not None},
+            "focal_final": {n: v.focal_final for n, v in imgs.items() if v.focal_final is not None},
+            "focal_status": {n: str(v.focal_status) for n, v in imgs.items()},
             "db": _db_stats(db)}
 
 
@@ -272,7 +232,9 @@ def _pct(vals: list) -> str:
     if not vals:
         return "-"
     m = statistics.median(vals)
-    return f"{m:.1f}" if len(vals) == 1 or max(vals) - min(vals) < 0.05 else f"{m:.1f} [{min(vals):.1f}-{max(vals):.1f}]"
+    if len(vals) == 1 or max(vals) - min(vals) < 0.05:
+        return f"{m:.1f}"
+    return f"{m:.1f} [{min(vals):.1f}-{max(vals):.1f}]"
 
 
 def summarize(records: list[dict]) -> str:
@@ -282,7 +244,8 @@ def summarize(records: list[dict]) -> str:
         variants = list(dict.fromkeys(r["variant"] for r in recs))
         ok = {v: [r for r in recs if r["variant"] == v and "error" not in r] for v in variants}
         errors = [r for r in recs if "error" in r]
-        stages = list(dict.fromkeys(s for v in variants for r in ok[v] for s in r["timings"] if s not in ("total", "wall")))
+        stages = list(dict.fromkeys(s for v in variants for r in ok[v] for s in r["timings"]
+                                    if s not in ("total", "wall")))
         nrep = max(len(ok[v]) for v in variants)
         lines.append(f"\n### {set_name}  ({nrep} repeat(s); seconds: median [min-max]; "
                      f"load avg {min(r['load_before'] for r in recs)} .. {max(r['load_after'] for r in recs)})\n")
@@ -319,7 +282,8 @@ def summarize(records: list[dict]) -> str:
                 continue
             n_img = rs[0]["num_images"]
             regs = sorted({r["registered"] for r in rs})
-            row = [v, "/".join(map(str, regs)) + f" of {n_img}", "/".join(map(str, sorted({r["num_models"] for r in rs}))),
+            row = [v, "/".join(map(str, regs)) + f" of {n_img}",
+                   "/".join(map(str, sorted({r["num_models"] for r in rs}))),
                    "/".join(map(str, sorted({r["db"]["num_cameras"] for r in rs}))),
                    _fmt_spread([r["db"]["keypoints_mean"] for r in rs], 0),
                    "/".join(map(str, sorted({r["db"]["verified_pairs"] for r in rs}))),
@@ -328,7 +292,8 @@ def summarize(records: list[dict]) -> str:
                    _pct([r["focal_final_err"]["median"] for r in rs]), _pct([r["focal_final_err"]["max"] for r in rs])]
             lines.append("| " + " | ".join(row) + " |")
         for r in errors:
-            lines.append(f"\nFAILED {r['variant']}: {r['error'].strip().splitlines()[-1] if r['error'].strip() else '?'}")
+            last = r["error"].strip().splitlines()[-1] if r["error"].strip() else "?"
+            lines.append(f"\nFAILED {r['variant']}: {last}")
     return "\n".join(lines)
 
 

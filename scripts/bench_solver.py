@@ -34,7 +34,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from colmap_hartley.bougnoux import bougnoux_batch  # noqa: E402
-from colmap_hartley.fundamental import estimate_fundamental  # noqa: E402
+from colmap_hartley.fundamental import FundamentalOptions, estimate_fundamental  # noqa: E402
 from colmap_hartley.hartley import focal_lengths, focal_lengths_batch, fundamental_8point  # noqa: E402
 from colmap_hartley.synthetic import random_two_view  # noqa: E402
 
@@ -148,7 +148,7 @@ def throughput(seed: int, sizes: list[int]) -> list[str]:
         for refine in (True, False):
             res = {}
 
-            def run_batch():
+            def run_batch(res=res, n=n, refine=refine):
                 res["r"] = focal_lengths_batch(F[:n], pp1[:n], pp2[:n], refine=refine)
 
             s = best_time(run_batch, 3 if n <= 300_000 else 2)
@@ -159,7 +159,7 @@ def throughput(seed: int, sizes: list[int]) -> list[str]:
         for rank2 in (False, True):
             res = {}
 
-            def run_b():
+            def run_b(res=res, n=n, rank2=rank2):
                 res["r"] = bougnoux_batch(F[:n], pp1[:n], pp2[:n], enforce_rank2=rank2)
 
             s = best_time(run_b, 2)
@@ -201,7 +201,7 @@ def accuracy(seed: int, trials: int, n_points: int, outlier_ratio: float):
             x1 = np.r_[scene.x1, rng.uniform(0, 1, (n_out, 2)) * scene.size1]
             x2 = np.r_[scene.x2, rng.uniform(0, 1, (n_out, 2)) * scene.size2]
             Fs = {"8-point": fundamental_8point(scene.x1, scene.x2)}
-            est = estimate_fundamental(x1, x2, max_error=max(1.0, 2 * sigma), seed=trial)
+            est = estimate_fundamental(x1, x2, FundamentalOptions(max_error=max(1.0, 2 * sigma)), seed=trial)
             Fs["robust"] = est.F if est.ok else None
             truth = np.array([scene.f1, scene.f2])
             for src, F in Fs.items():

@@ -38,9 +38,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from colmap_hartley import database, features, fundamental, hartley, synthetic  # noqa: E402
+from colmap_hartley import database, features, fundamental, hartley, matching, synthetic  # noqa: E402
+from colmap_hartley.fundamental import FundamentalOptions  # noqa: E402
 from colmap_hartley.options import load_options  # noqa: E402
-from colmap_hartley.pipeline import resolve_features  # noqa: E402
 
 VARIANTS = ("magsac", "huber-0.5", "cauchy-0.5", "inliers-only", "default")
 
@@ -48,7 +48,7 @@ VARIANTS = ("magsac", "huber-0.5", "cauchy-0.5", "inliers-only", "default")
 def refined(x1: np.ndarray, x2: np.ndarray, seed: int = 0) -> dict[str, np.ndarray] | None:
     """F of every variant for one pair of matched pixel coordinates, or None if MAGSAC fails."""
     cv2.setRNGSeed(seed)
-    est = fundamental.estimate_fundamental(x1, x2, max_error=1.0, refine=False, seed=seed)
+    est = fundamental.estimate_fundamental(x1, x2, FundamentalOptions(max_error=1.0), refine=False, seed=seed)
     if not est.ok:
         return None
     F0 = est.F
@@ -60,7 +60,7 @@ def refined(x1: np.ndarray, x2: np.ndarray, seed: int = 0) -> dict[str, np.ndarr
 
     out = {"magsac": F0, "huber-0.5": ls(3.0, "huber", 0.5), "cauchy-0.5": ls(3.0, "cauchy", 0.5),
            "inliers-only": ls(1.0, "linear", 1.0)}
-    default = fundamental.estimate_fundamental(x1, x2, max_error=1.0, seed=seed)
+    default = fundamental.estimate_fundamental(x1, x2, FundamentalOptions(max_error=1.0), seed=seed)
     out["default"] = default.F if default.ok else F0
     return out
 
@@ -79,13 +79,10 @@ def real_pairs(set_dir: Path, few: bool, work: Path):
     """(x1, x2, pp1, pp2, f1_true, f2_true) of every verified pair of a set."""
     gt = json.loads((set_dir / "gt.json").read_text())["images"]
     db = work / f"{set_dir.name}.db"
-    fo = load_options().features
-    if few:
-        fo.few_images = 10**6  # the settings of a two-image folder, for every image
-    first_octave, max_num_features = resolve_features(set_dir / "images", fo)
-    features.ensure_features(db, set_dir / "images", camera_model=fo.camera_model, first_octave=first_octave,
-                             max_num_features=max_num_features, max_image_size=fo.max_image_size)
-    features.ensure_matches(db)
+    # few: the settings of a two-image folder, for every image
+    opts = load_options(overrides={"features": {"few_images": 10**6}} if few else None)
+    features.extract(db, set_dir / "images", opts.features, num_threads=opts.num_threads)
+    matching.match(db, opts.matching, num_threads=opts.num_threads, seed=opts.seed)
     images = database.read_images(db)
     keypoints = database.read_keypoints(db, list(images))
     for pm in database.read_verified_pairs(db, min_inliers=30):

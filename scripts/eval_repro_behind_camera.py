@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pycolmap  # noqa: E402
 
-from colmap_hartley import features, pipeline  # noqa: E402
+from colmap_hartley import features, matching, pipeline  # noqa: E402
 from colmap_hartley.options import load_options  # noqa: E402
 
 
@@ -36,13 +36,10 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix="repro_behind_"))
     try:
         opts = load_options(overrides={"export": {"render": False}})
-        fo = opts.features
         db = work / "db.db"
-        first_octave, max_num_features = pipeline.resolve_features(args.set / "images", fo)
-        features.ensure_features(db, args.set / "images", image_names=args.pair, camera_mode=fo.camera_mode,
-                                 camera_model=fo.camera_model, max_num_features=max_num_features,
-                                 first_octave=first_octave, max_image_size=fo.max_image_size)
-        features.ensure_matches(db, seed=0)
+        features.extract(db, args.set / "images", opts.features, num_threads=opts.num_threads,
+                         image_names=args.pair)
+        matching.match(db, opts.matching, num_threads=opts.num_threads, seed=opts.seed)
         report = pipeline.init(db, output=work / "out", options=opts, progress=False)
         rec = pycolmap.Reconstruction(str(work / "out" / "sparse" / "0"))
         behind = []
@@ -52,7 +49,7 @@ def main() -> int:
                 if (im.cam_from_world() * p.xyz)[2] <= 0:
                     behind.append((pid, im.name, p.error))
         errs = np.array([p.error for p in rec.points3D.values()])
-        print(f"report mean_reprojection_error: {report['mean_reprojection_error']:.3g}")
+        print(f"report mean_reprojection_error: {report.mean_reprojection_error:.3g}")
         print(f"{len(errs)} points, {int((errs > 1e6).sum())} with error > 1e6 px; "
               f"{len(behind)} observation(s) behind the camera: {behind[:5]}")
         print("BUG REPRODUCED" if behind else "not reproduced (points all in front)")

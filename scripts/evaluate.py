@@ -52,11 +52,12 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
+import eval_metrics as M  # noqa: E402
 import pycolmap  # noqa: E402
 
-import eval_metrics as M  # noqa: E402
-from colmap_hartley import database, features, mapping, pipeline  # noqa: E402
+from colmap_hartley import database, features, mapping, matching, pipeline  # noqa: E402
 from colmap_hartley.options import load_options  # noqa: E402
+from colmap_hartley.statuses import describe  # noqa: E402
 
 logger = logging.getLogger("evaluate")
 
@@ -165,7 +166,7 @@ def subset_db(src: Path, dst: Path, keep: list[str]) -> None:
             doomed = [(pid,) for (pid,) in conn.execute(f"SELECT pair_id FROM {table}")
                       if not set(database.pair_id_to_image_pair(pid)) <= keep_ids]
             conn.executemany(f"DELETE FROM {table} WHERE pair_id = ?", doomed)
-        for image_id, name in rows:
+        for image_id, _name in rows:
             if image_id in keep_ids:
                 continue
             for table in ("keypoints", "descriptors"):
@@ -216,17 +217,11 @@ def build_shared_db(s: ImageSet, work: Path, reuse: bool, first_octave: int | No
     # alone. On this machine one thread was not slower (lund: 10 s either way).
     # The whole set's settings serve its subsets too (one extraction for all methods), so pairs and
     # triples here have fewer keypoints than `init` would extract for a folder of two or three.
-    first_octave, max_num_features = pipeline.resolve_features(s.image_dir, fo)
-    skipped = features.ensure_features(
-        db, s.image_dir, camera_mode=fo.camera_mode, camera_model=fo.camera_model,
-        max_num_features=max_num_features, first_octave=first_octave,
-        max_image_size=fo.max_image_size, num_threads=EXTRACTION_THREADS)
+    skipped = features.extract(db, s.image_dir, fo, num_threads=EXTRACTION_THREADS).skipped
     t1 = time.perf_counter()
     if skipped:
         logger.warning("%s: skipped images %s", s.name, skipped)
-    features.ensure_matches(db, strategy=mo.strategy, exhaustive_max_images=mo.exhaustive_max_images,
-                            sequential_overlap=mo.sequential_overlap, vocab_tree_path=mo.vocab_tree_path or None,
-                            num_threads=NUM_THREADS, seed=SEED)
+    matching.match(db, mo, num_threads=NUM_THREADS, seed=SEED)
     t2 = time.perf_counter()
     timings = {"features": round(t1 - t0, 2), "matching": round(t2 - t1, 2)}
     meta.write_text(json.dumps({"key": key, "timings_s": timings}))
@@ -242,13 +237,13 @@ def db_focals(db: Path) -> dict[str, float]:
 
 def _incremental(db: Path, image_dir: Path, out: Path) -> dict:
     """COLMAP's incremental mapper with its defaults (threads and seeds fixed)."""
-    opts = mapping.incremental_options(num_threads=NUM_THREADS, seed=SEED)  # COLMAP defaults otherwise
+    opts = mapping.incremental_options(None, num_threads=NUM_THREADS, seed=SEED)  # COLMAP defaults otherwise
     out.mkdir(parents=True, exist_ok=True)
     return dict(pycolmap.incremental_mapping(str(db), str(image_dir), str(out), opts))
 
 
 def _global(db: Path, image_dir: Path, out: Path) -> dict:
-    return mapping.global_mapping(db, image_dir, out, num_threads=NUM_THREADS, seed=SEED)
+    return mapping.global_mapping(db, image_dir, out, None, num_threads=NUM_THREADS, seed=SEED)
 
 
 def _vgc(db: Path) -> bool:
@@ -283,14 +278,14 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
                 report = pipeline.init(db, image_path=None, output=work / "out", options=opts, progress=False)
             except pipeline.InitError as exc:
                 raise RuntimeError(f"InitError: {exc}") from None
-            res["timings_s"] = dict(report["timings_s"])
-            for n, v in report["images"].items():
-                f0 = v["focal_init"]
+            res["timings_s"] = dict(report.timings_s)
+            for n, v in report.images.items():
+                f0 = v.focal_init
                 res["focal_before"][n] = f0 if f0 is not None else pipeline.default_focal(*sizes[n])
-                res["focal_status"][n] = v["focal_status"]
-            ip = report.get("initial_pair")  # None when the pipeline let COLMAP pick its own seed
-            res["initial_pair"] = None if not ip else [ip.get("image1"), ip.get("image2")]
-            res["camera_groups"] = report.get("camera_groups", [])
+                res["focal_status"][n] = describe(v.focal_status, v.focal_detail)
+            seed = report.seed.seed  # None when the pipeline let COLMAP pick its own seed
+            res["initial_pair"] = None if seed is None else [seed.name1, seed.name2]
+            res["camera_groups"] = report.camera_groups
             sparse = work / "out" / "sparse"
             if sparse.is_dir():
                 for d in sorted(sparse.iterdir()):
@@ -424,7 +419,8 @@ def aggregate(runs: list[dict], s: ImageSet) -> dict:
         agg["num_pose_pairs"] = len(errs)
         agg["auc"] = dict(zip((f"@{int(t)}" for t in M.AUC_THRESHOLDS), M.pose_auc(errs)))
         agg["pair_errors_deg"] = errs
-        agg["rotation_err_deg"] = M.stats([v for r in runs if "aligned" in r for v in r["aligned"]["rotation_deg"].values()])
+        agg["rotation_err_deg"] = M.stats([v for r in runs if "aligned" in r
+                                           for v in r["aligned"]["rotation_deg"].values()])
         agg["centre_err"] = M.stats([v for r in runs if "aligned" in r for v in r["aligned"]["centre"].values()])
         agg["centre_err_rel_pct"] = M.stats([v for r in runs if "aligned" in r
                                              for v in r["aligned"]["centre_rel_pct"].values()])
@@ -522,7 +518,8 @@ def markdown_set(setname: str, sres: dict) -> str:
                     row += [_mm(kres["consensus"]["deviation_from_consensus_pct"].get(m, {}))]
             if sres["has_pose"]:
                 if kind == "pairs":
-                    row += [_mm(a["relative_rotation_err_deg"], "{:.2f}"), _mm(a["relative_translation_err_deg"], "{:.2f}")]
+                    row += [_mm(a["relative_rotation_err_deg"], "{:.2f}"),
+                            _mm(a["relative_translation_err_deg"], "{:.2f}")]
                 else:
                     row += [_mm(a["rotation_err_deg"], "{:.2f}"), _mm(a["centre_err_rel_pct"], "{:.1f}")]
                 row += [" / ".join(_f(100 * a["auc"][k], "{:.1f}") for k in ("@5", "@10", "@20"))]
@@ -685,8 +682,9 @@ def write_outputs(results: dict, out: Path, plots: bool) -> None:
     md = ["# colmap-hartley evaluation", "",
           f"pycolmap {results['pycolmap']}, {results['num_threads']} threads, seed {results['seed']}, "
           f"SIFT first_octave {results.get('first_octave')}; code {results['code']['commit']}"
-          f"{' + uncommitted changes in ' + ', '.join(results['code']['modified']) if results['code']['modified'] else ''}"
-          f"{', QUICK mode' if results['quick'] else ''}; total wall time {results.get('wall_time_s', 0):.0f} s.",
+          + (f" + uncommitted changes in {', '.join(results['code']['modified'])}" if results['code']['modified']
+             else "")
+          + f"{', QUICK mode' if results['quick'] else ''}; total wall time {results.get('wall_time_s', 0):.0f} s.",
           "Focal errors are |f - f_gt| / f_gt; 'before' is what the method starts mapping from "
           "(COLMAP default: 1.2 max(w, h); VGC: the database after calibrate_view_graph; colmap-hartley: "
           "its focal_init, or 1.2 max(w, h) where it has none). Rotation / centre errors after a similarity "

@@ -26,9 +26,8 @@ pytestmark = pytest.mark.slow
 
 def test_pose_auc_and_alignment_metrics():
     """The metric helpers on cases with known answers (fast, no data needed)."""
-    import numpy as np
-
     import eval_metrics as M
+    import numpy as np
 
     # AUC: all pairs exact -> 1; all failed -> 0; errors uniform in [0, 10] -> @10 = 0.5 (approx.)
     assert M.pose_auc([0.0, 0.0]) == pytest.approx([1.0, 1.0, 1.0])

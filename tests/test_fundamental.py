@@ -4,10 +4,9 @@ import numpy as np
 import pytest
 
 from colmap_hartley.fundamental import (
-    METHODS,
     FundamentalEstimate,
+    FundamentalOptions,
     estimate_fundamental,
-    fundamental_7point_batch,
     refine_fundamental,
     sampson_distances,
 )
@@ -33,11 +32,10 @@ def _clean_projections(scene):
     return project(scene.K1, X), project(scene.K2, X @ scene.R.T + scene.t)
 
 
-@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_inliers_recovered_and_F_close_to_truth(method, seed):
+def test_inliers_recovered_and_F_close_to_truth(seed):
     scene, x1, x2, truth = _with_outliers(seed)
-    est = estimate_fundamental(x1, x2, max_error=1.0, method=method, seed=seed)
+    est = estimate_fundamental(x1, x2, FundamentalOptions(max_error=1.0), seed=seed)
     assert isinstance(est, FundamentalEstimate)
     assert est.ok, est.status
     assert est.F.shape == (3, 3)
@@ -46,20 +44,18 @@ def test_inliers_recovered_and_F_close_to_truth(method, seed):
     tp = (est.inlier_mask & truth).sum()
     assert tp / truth.sum() > 0.85  # recall (threshold 1 px at 0.5 px noise)
     assert tp / est.inlier_mask.sum() > 0.98  # precision
-    assert est.num_inliers == est.inlier_mask.sum() == est.stats["num_inliers"]
-    assert est.stats["inlier_ratio"] == pytest.approx(est.num_inliers / len(x1))
-    assert est.stats["rms_sampson_px"] < 0.8
-    assert est.stats["time_s"] > 0
+    assert est.num_inliers == est.inlier_mask.sum() == est.stats.num_inliers
+    assert est.stats.inlier_ratio == pytest.approx(est.num_inliers / len(x1))
+    assert est.stats.rms_sampson_px < 0.8
+    assert est.stats.time_s > 0
     # The noise-free projections lie close to the estimated epipolar geometry.
     c1, c2 = _clean_projections(scene)
     assert np.sqrt(np.mean(sampson_distances(est.F, c1, c2) ** 2)) < 0.5
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_focal_lengths_from_the_estimate(method):
+def test_focal_lengths_from_the_estimate():
     scene, x1, x2, _ = _with_outliers(5, n_inliers=400, outlier_ratio=0.3, noise_px=0.5)
-    est = estimate_fundamental(x1, x2, method=method, seed=0, pp1=scene.pp1, pp2=scene.pp2,
-                               require_real_focals=True)
+    est = estimate_fundamental(x1, x2, seed=0)
     assert est.ok, est.status
     res = focal_lengths(est.F, scene.pp1, scene.pp2)
     assert res.ok
@@ -67,22 +63,20 @@ def test_focal_lengths_from_the_estimate(method):
     assert res.f2 == pytest.approx(scene.f2, rel=0.05)
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_deterministic_for_a_seed(method):
+def test_deterministic_for_a_seed():
     _, x1, x2, _ = _with_outliers(3)
-    a = estimate_fundamental(x1, x2, method=method, seed=7)
-    b = estimate_fundamental(x1, x2, method=method, seed=7)
+    a = estimate_fundamental(x1, x2, seed=7)
+    b = estimate_fundamental(x1, x2, seed=7)
     np.testing.assert_array_equal(a.F, b.F)
     np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)
 
 
-@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("n", [0, 1, 7])
-def test_fewer_than_eight_points_gives_a_status(method, n):
+def test_fewer_than_eight_points_gives_a_status(n):
     rng = np.random.default_rng(n)
     x1 = rng.uniform(0, 640, (n, 2))
     x2 = rng.uniform(0, 640, (n, 2))
-    est = estimate_fundamental(x1, x2, method=method)
+    est = estimate_fundamental(x1, x2)
     assert not est.ok
     assert est.status == "too few correspondences"
     assert np.isnan(est.F).all()
@@ -90,16 +84,15 @@ def test_fewer_than_eight_points_gives_a_status(method, n):
     assert est.num_inliers == 0
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_degenerate_input_gives_a_status(method):
+def test_degenerate_input_gives_a_status():
     x = np.full((50, 2), 100.0)  # one point repeated
-    est = estimate_fundamental(x, x + 5.0, method=method)
+    est = estimate_fundamental(x, x + 5.0)
     assert not est.ok and est.status == "too few correspondences"
     # Points on one line in both images: F is not determined; any outcome but an exception is fine.
     s = np.linspace(0, 1, 60)[:, None]
     x1 = np.c_[s * 600, s * 400]
     x2 = np.c_[s * 500 + 10, s * 300 + 20]
-    est = estimate_fundamental(x1, x2, method=method)
+    est = estimate_fundamental(x1, x2)
     assert isinstance(est.status, str)
     assert est.inlier_mask.shape == (60,)
 
@@ -116,36 +109,15 @@ def test_non_finite_correspondences_are_ignored():
 
 def test_bad_arguments_raise():
     x = np.zeros((10, 2))
-    with pytest.raises(ValueError, match="Unknown method"):
-        estimate_fundamental(x, x, method="lmeds")
     with pytest.raises(ValueError, match="shape"):
         estimate_fundamental(x, np.zeros((9, 2)))
-    with pytest.raises(ValueError, match="principal points"):
-        estimate_fundamental(x, x, require_real_focals=True)
 
 
 def test_refinement_lowers_the_sampson_error():
     scene, x1, x2, truth = _with_outliers(6, noise_px=1.0, outlier_ratio=0.0)
-    est = estimate_fundamental(x1, x2, max_error=3.0, refine=False, seed=0)
+    est = estimate_fundamental(x1, x2, FundamentalOptions(max_error=3.0), refine=False, seed=0)
     F, info = refine_fundamental(est.F, x1[est.inlier_mask], x2[est.inlier_mask])
     assert info["refined"]
     assert info["rms_after"] <= info["rms_before"]
     assert np.linalg.svd(F, compute_uv=False)[2] < 1e-12
     assert np.linalg.norm(F) == pytest.approx(1.0)
-
-
-def test_seven_point_solver_contains_the_true_F():
-    rng = np.random.default_rng(8)
-    scene = random_two_view(rng, n_points=7)
-    h1 = np.c_[scene.x1, np.ones(7)][None]
-    h2 = np.c_[scene.x2, np.ones(7)][None]
-    # Condition the points as the estimator does (any invertible T works for the algebra).
-    T1 = np.diag([1 / scene.size1[0], 1 / scene.size1[0], 1.0])
-    T2 = np.diag([1 / scene.size2[0], 1 / scene.size2[0], 1.0])
-    F, valid = fundamental_7point_batch(h1 @ T1.T, h2 @ T2.T)
-    assert valid[0].any()
-    true_n = np.linalg.inv(T2).T @ scene.F @ np.linalg.inv(T1)
-    true_n /= np.linalg.norm(true_n)
-    dists = [min(np.linalg.norm(F[0, k] - true_n), np.linalg.norm(F[0, k] + true_n))
-             for k in range(3) if valid[0, k]]
-    assert min(dists) < 1e-8

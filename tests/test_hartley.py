@@ -58,7 +58,7 @@ def test_agrees_with_bougnoux_on_exact_and_noisy_F():
     """Hartley's algebra and Bougnoux's formula are two formulations of one function of F: they must
     agree on any rank-2 F, noisy or not, wherever both are defined."""
     Fs, pp1s, pp2s = [], [], []
-    for seed, sc in scenes("general", range(300), n_points=40, noise_px=1.0):
+    for _seed, sc in scenes("general", range(300), n_points=40, noise_px=1.0):
         Fs += [sc.F, hartley.fundamental_8point(sc.x1, sc.x2)]
         pp1s += [sc.pp1] * 2
         pp2s += [sc.pp2] * 2
@@ -155,7 +155,7 @@ def test_calibrated_relative_pose_section_2_3():
 
 def test_noisy_matches_give_close_focal_lengths():
     errs = []
-    for seed, sc in scenes("general", range(100), n_points=200, noise_px=0.5, focal_range=(0.6, 2.0)):
+    for _seed, sc in scenes("general", range(100), n_points=200, noise_px=0.5, focal_range=(0.6, 2.0)):
         pose = hartley.uncalibrated_relative_pose(sc.x1, sc.x2, sc.pp1, sc.pp2)
         if pose.ok and pose.conditioning > 0.1:
             errs.append(max(rel(pose.f1, sc.f1), rel(pose.f2, sc.f2)))

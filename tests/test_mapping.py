@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
+from conftest import make_scene
 
 from colmap_hartley import database as dbm
 from colmap_hartley import mapping
-from conftest import make_scene
 
 
 def two_view_input(truth: pycolmap.Reconstruction, name1: str, name2: str):
@@ -100,10 +100,11 @@ def test_continue_incremental_registers_all_images(scene, tmp_path: Path) -> Non
                                                 R, t, pts, idx1, idx2)
     init = mapping.write_reconstruction(rec, tmp_path / "init")
     registered: list[int] = []
+    options = mapping.incremental_options(mapping.MappingOptions(min_model_size=3, abs_pose_min_num_inliers=15),
+                                          num_threads=1, seed=0)
     models = mapping.continue_incremental(
-        db_path, tmp_path / "images", init, tmp_path / "sparse",
+        db_path, tmp_path / "images", init, tmp_path / "sparse", options,
         on_image_registered=lambda: registered.append(1),
-        min_model_size=3, abs_pose_min_num_inliers=15, num_threads=1, seed=0,
     )
     assert set(models) == {0}
     model = models[0]
@@ -116,14 +117,14 @@ def test_continue_incremental_registers_all_images(scene, tmp_path: Path) -> Non
         assert model.cameras[image.camera_id].focal_length == pytest.approx(
             truth.cameras[image.camera_id].focal_length, rel=1e-3)
     with pytest.raises(mapping.MappingError, match="not empty"):
-        mapping.continue_incremental(db_path, tmp_path / "images", init, tmp_path / "sparse")
+        mapping.continue_incremental(db_path, tmp_path / "images", init, tmp_path / "sparse", options)
 
 
 def test_global_mapping_from_database_focals(scene, tmp_path: Path) -> None:
     db_path, truth, names = scene
     focals = {cam_id: cam.focal_length for cam_id, cam in truth.cameras.items()}
     dbm.write_focal_lengths(db_path, focals, set_prior=True)
-    models = mapping.global_mapping(db_path, tmp_path / "images", tmp_path / "global", num_threads=1, seed=0)
+    models = mapping.global_mapping(db_path, tmp_path / "images", tmp_path / "global", None, num_threads=1, seed=0)
     assert models
     best = max(models.values(), key=lambda r: r.num_reg_images())
     assert best.num_reg_images() == len(names)
@@ -150,8 +151,9 @@ def test_shared_camera_then_incremental_mapping(tmp_path: Path) -> None:
     assert rec.num_cameras() == 1
     assert rec.cameras[cam_id].focal_length == pytest.approx(1500.0, rel=5e-3)
     init = mapping.write_reconstruction(rec, tmp_path / "init")
-    models = mapping.continue_incremental(db_path, tmp_path / "images", init, tmp_path / "sparse",
-                                          min_model_size=3, num_threads=1, seed=0)
+    options = mapping.incremental_options(mapping.MappingOptions(min_model_size=3, abs_pose_min_num_inliers=30),
+                                          num_threads=1, seed=0)
+    models = mapping.continue_incremental(db_path, tmp_path / "images", init, tmp_path / "sparse", options)
     assert models[0].num_reg_images() == len(names) and models[0].num_cameras() == 1
     assert models[0].cameras[cam_id].focal_length == pytest.approx(1500.0, rel=1e-3)
 

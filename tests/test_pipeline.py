@@ -8,7 +8,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_hartley import cli, database, pipeline
+from colmap_hartley import cli, database, features, pipeline
 from colmap_hartley.options import load_options
 
 
@@ -22,7 +22,7 @@ def demo_run(demo_scene, tmp_path_factory):
     root = tmp_path_factory.mktemp("demo_run")
     db = root / "database.db"
     report = pipeline.init(db, image_path=demo_scene.image_dir, output=root / "out",
-                           options=load_options(), progress=False)
+                           options=load_options(), progress=False).to_json()
     return root, db, report
 
 
@@ -76,7 +76,7 @@ def test_two_images_give_a_model(demo_scene, tmp_path):
     for n in names:
         shutil.copy(demo_scene.image_dir / n, images / n)
     report = pipeline.init(tmp_path / "db.db", image_path=images, output=tmp_path / "out",
-                           options=fast_options(), progress=False)
+                           options=fast_options(), progress=False).to_json()
     assert report["registered_images"] == 2
     rec = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))
     assert rec.num_reg_images() == 2 and rec.num_points3D() > 100
@@ -95,11 +95,11 @@ def test_two_images_give_a_model(demo_scene, tmp_path):
 def test_rerun_on_the_same_database_is_idempotent(demo_scene, tmp_path):
     db, out = tmp_path / "db.db", tmp_path / "out"
     first = pipeline.init(db, image_path=demo_scene.image_dir, output=out, options=fast_options(),
-                          progress=False)
+                          progress=False).to_json()
     with sqlite3.connect(db) as conn:
         counts = [conn.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("cameras", "images")]
     second = pipeline.init(db, image_path=demo_scene.image_dir, output=out, options=fast_options(),
-                           progress=False)
+                           progress=False).to_json()
     with sqlite3.connect(db) as conn:
         again = [conn.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("cameras", "images")]
     assert counts == again
@@ -157,12 +157,15 @@ def test_output_folder_with_other_content_is_not_overwritten(demo_run, tmp_path)
 
 
 def test_presets_load_and_default_toml_is_the_defaults():
+    import tomllib
     from pathlib import Path
 
     from colmap_hartley.options import InitOptions, as_dict
 
     configs = Path(__file__).resolve().parents[1] / "configs"
     assert as_dict(load_options(configs / "default.toml")) == as_dict(InitOptions())
+    # Every key written out, none missing: the file IS the defaults.
+    assert tomllib.loads((configs / "default.toml").read_text()) == as_dict(InitOptions())
     for preset in configs.glob("*.toml"):
         load_options(preset)
 
@@ -173,6 +176,26 @@ def test_few_images_get_upsampled_features(tmp_path, demo_scene):
     few.mkdir()
     for p in sorted(demo_scene.image_dir.iterdir())[:2]:
         shutil.copy(p, few / p.name)
-    assert pipeline.resolve_features(few, fo) == (-1, fo.few_images_max_num_features)
+    assert features.resolve_features(few, fo) == (-1, fo.few_images_max_num_features)
     fo.first_octave = 0  # an explicit choice is kept
-    assert pipeline.resolve_features(few, fo) == (0, fo.max_num_features)
+    assert features.resolve_features(few, fo) == (0, fo.max_num_features)
+
+
+def test_calibrate_writes_focal_lengths_and_stops(demo_scene, tmp_path, capsys):
+    """`calibrate`: focal lengths into the database and the report, no model (another mapper continues)."""
+    db, out = tmp_path / "db.db", tmp_path / "out"
+    code = cli.main(["calibrate", "--db", str(db), "--image_path", str(demo_scene.image_dir), "--output", str(out),
+                     "-q"])
+    assert code == 0, capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    assert report["registered_images"] == 0 and report["models"] == {} and not (out / "sparse").exists()
+    truth = {n: c.focal for n, c in demo_scene.cameras.items()}
+    records = database.read_images(db)
+    for name, im in report["images"].items():
+        assert im["focal_status"] == "ok"
+        assert abs(im["focal_init"] / truth[name] - 1) < 0.02
+        assert abs(database.focal_length(records[name]) / im["focal_init"] - 1) < 1e-6
+    # COLMAP's own mapper continues from the calibrated database.
+    models = pycolmap.incremental_mapping(str(db), str(demo_scene.image_dir), str(tmp_path / "sparse"))
+    best = max(models.values(), key=lambda m: m.num_reg_images())
+    assert best.num_reg_images() == 6

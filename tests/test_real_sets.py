@@ -9,11 +9,10 @@ import sqlite3
 
 import numpy as np
 import pytest
+from conftest import dataset, true_focals
 
-from colmap_hartley import database, features, pipeline
+from colmap_hartley import database, features, matching, pipeline
 from colmap_hartley.options import load_options
-
-from conftest import REPO, dataset, true_focals
 
 pytestmark = pytest.mark.slow
 
@@ -31,12 +30,9 @@ def matched(tmp_path_factory):
         if name not in cache:
             path = dataset(name)
             db = tmp_path_factory.mktemp(name) / "database.db"
-            fo = load_options().features
-            first_octave, max_num_features = pipeline.resolve_features(path / "images", fo)
-            features.ensure_features(db, path / "images", camera_model=fo.camera_model,
-                                     first_octave=first_octave, max_num_features=max_num_features,
-                                     max_image_size=fo.max_image_size, num_threads=2)
-            features.ensure_matches(db, num_threads=2)
+            opts = load_options()
+            features.extract(db, path / "images", opts.features, num_threads=2)
+            matching.match(db, opts.matching, num_threads=2, seed=0)
             cache[name] = (path, db)
         return cache[name]
 
@@ -48,7 +44,7 @@ def run(matched, name, tmp_path, **over):
     db = tmp_path / "database.db"
     shutil.copy(db0, db)
     return pipeline.init(db, image_path=path / "images", output=tmp_path / "out", options=options(**over),
-                         progress=False), db
+                         progress=False).to_json(), db
 
 
 def focal_errors(report, truth, key):
@@ -132,7 +128,7 @@ def test_two_image_subsets(tmp_path, name):
             shutil.copy(path / "images" / n, images / n)
         report = pipeline.init(images.parent / "db.db", image_path=images, output=images.parent / "out",
                                options=load_options(None, {"export": {"render": False}}),
-                               progress=False)
+                               progress=False).to_json()
         assert report["registered_images"] == 2, (a, b)
         pair = report["pairs"][0]
         ims = report["images"]

@@ -13,10 +13,10 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
+from conftest import REPO, make_scene
 
 from colmap_hartley import cli, database, pipeline
 from colmap_hartley.options import load_options
-from conftest import REPO, make_scene
 
 
 def fast_options(**over):
@@ -136,7 +136,7 @@ def test_corrupt_images_are_skipped_with_a_warning(demo_scene, tmp_path, caplog)
     ok, jpeg = cv2.imencode(".jpg", cv2.imread(str(images / "view_00.png")))
     (images / "cut.jpg").write_bytes(jpeg.tobytes()[: len(jpeg) // 2])
     report = pipeline.init(tmp_path / "db.db", image_path=images, output=tmp_path / "out",
-                           options=fast_options(), progress=False)
+                           options=fast_options(), progress=False).to_json()
     assert report["registered_images"] == 6
     assert "cut.jpg" in caplog.text and "garbage.jpg" in caplog.text
 
@@ -147,10 +147,10 @@ def test_corrupt_images_are_skipped_with_a_warning(demo_scene, tmp_path, caplog)
 def test_backup_before_writing_and_only_cameras_change(demo_scene, tmp_path):
     db = tmp_path / "db.db"
     pipeline.init(db, image_path=demo_scene.image_dir, output=tmp_path / "a", options=fast_options(),
-                  progress=False)
+                  progress=False).to_json()
     before = {t: table_digest(db, t) for t in ("keypoints", "descriptors", "matches", "two_view_geometries")}
     cams_before = table_digest(db, "cameras")
-    report = pipeline.init(db, output=tmp_path / "b", options=fast_options(), progress=False)
+    report = pipeline.init(db, output=tmp_path / "b", options=fast_options(), progress=False).to_json()
     backup = tmp_path / "db.db.hartley-backup"
     assert report["backup"] == str(backup) and backup.exists() and integrity(backup) == "ok"
     for t, digest in before.items():
@@ -161,14 +161,14 @@ def test_backup_before_writing_and_only_cameras_change(demo_scene, tmp_path):
 def test_user_prior_focal_is_respected(demo_scene, tmp_path):
     db = tmp_path / "db.db"
     pipeline.init(db, image_path=demo_scene.image_dir, output=tmp_path / "a", options=fast_options(),
-                  progress=False)
+                  progress=False).to_json()
     rec = database.read_images(db)["view_02.png"]
     params = np.array(rec.params)
     params[0] = 700.0  # the user's own value, flagged as a prior
     with sqlite3.connect(db) as conn:
         conn.execute("UPDATE cameras SET params = ?, prior_focal_length = 1 WHERE camera_id = ?",
                      (params.astype(np.float64).tobytes(), rec.camera_id))
-    report = pipeline.init(db, output=tmp_path / "b", options=fast_options(), progress=False)
+    report = pipeline.init(db, output=tmp_path / "b", options=fast_options(), progress=False).to_json()
     assert report["images"]["view_02.png"]["focal_status"] == "prior"
     assert database.focal_length(database.read_images(db)["view_02.png"]) == 700.0
 
@@ -206,7 +206,7 @@ def test_interrupt_leaves_the_database_sound(demo_scene, tmp_path, sig, delay):
 def test_degenerate_geometry_completes_and_claims_no_focal(tmp_path, kind, tilt):
     """Axes meeting (tilt 0: every camera looks at the origin), pure rotation, a plane."""
     db, _ = make_scene(tmp_path, kind=kind, tilt_deg=tilt, noise_px=0.5, num_images=6)
-    report = pipeline.init(db, output=tmp_path / "out", options=fast_options(), progress=False)
+    report = pipeline.init(db, output=tmp_path / "out", options=fast_options(), progress=False).to_json()
     assert report["registered_images"] >= 2
     assert report["pairs"] and all(p["status"] != "ok" for p in report["pairs"])
     assert any("degenerate" in p["status"] or "ill-conditioned" in p["status"] for p in report["pairs"])
@@ -215,16 +215,19 @@ def test_degenerate_geometry_completes_and_claims_no_focal(tmp_path, kind, tilt)
     assert integrity(db) == "ok"
 
 
-def test_cli_exit_2_when_no_focal_is_recovered(tmp_path, capsys):
+def test_cli_no_focal_is_a_warning_or_with_require_focal_exit_2(tmp_path, capsys):
     db, _ = make_scene(tmp_path, kind="planar", noise_px=0.5, num_images=6)
     code = run_cli("--db", db, "--output", tmp_path / "out", "--no_render")
+    assert code == 0  # a model was written
+    assert "no focal length could be recovered" in capsys.readouterr().err
+    code = run_cli("--db", db, "--output", tmp_path / "out", "--no_render", "--require_focal")
     assert code == 2
     assert "no focal length could be recovered" in capsys.readouterr().err
 
 
 def test_general_synthetic_scene_recovers_focal_lengths(tmp_path):
     db, truth = make_scene(tmp_path, noise_px=0.5, num_images=6)
-    report = pipeline.init(db, output=tmp_path / "out", options=fast_options(), progress=False)
+    report = pipeline.init(db, output=tmp_path / "out", options=fast_options(), progress=False).to_json()
     true = {im.name: truth.cameras[im.camera_id].focal_length for im in truth.images.values()}
     errs = [abs(im["focal_init"] / true[n] - 1) for n, im in report["images"].items()]
     assert report["registered_images"] == 6 and max(errs) < 0.03

@@ -1,0 +1,54 @@
+"""The pairs stage: the robust F of every verified pair, its inliers and its homography ratio.
+
+Pure numpy and OpenCV on the database snapshot (no pycolmap call).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from tqdm import tqdm
+
+from colmap_hartley import fundamental, initial_pair
+
+if TYPE_CHECKING:
+    from colmap_hartley.database import Snapshot
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["PairGeometry", "estimate_pairs"]
+
+
+@dataclass
+class PairGeometry:
+    """A verified pair with its robust F (x2^T F x1 = 0, pixels) and F's inliers."""
+
+    name1: str
+    name2: str
+    F: np.ndarray  # [3, 3]
+    x1: np.ndarray  # [n, 2] inlier keypoints (pixels, COLMAP convention)
+    x2: np.ndarray
+    idx1: np.ndarray  # [n] their keypoint indices
+    idx2: np.ndarray
+    fit: fundamental.FitStats
+    homography_ratio: float  # fraction of the inliers one homography also explains
+
+
+def estimate_pairs(snapshot: Snapshot, options: fundamental.FundamentalOptions, *, seed: int,
+                   progress: bool = False) -> list[PairGeometry]:
+    """Robust F of every verified pair of the snapshot (pairs that give none are left out)."""
+    out = []
+    for pm in tqdm(snapshot.pairs, desc="pairs", unit="pair", disable=not progress):
+        x1 = snapshot.keypoints[pm.name1][pm.matches[:, 0]]
+        x2 = snapshot.keypoints[pm.name2][pm.matches[:, 1]]
+        est = fundamental.estimate_fundamental(x1, x2, options, seed=seed)
+        if not est.ok:
+            logger.debug("pair %s / %s: %s", pm.name1, pm.name2, est.status)
+            continue
+        m = est.inlier_mask
+        out.append(PairGeometry(pm.name1, pm.name2, est.F, x1[m], x2[m], pm.matches[m, 0], pm.matches[m, 1],
+                                est.stats, initial_pair.homography_ratio(x1[m], x2[m], options.max_error)))
+    return out

@@ -1,0 +1,224 @@
+"""The report of a run: typed, built from the stages' results, written as OUTPUT/report.json.
+
+Consumers read the `Report`'s fields (enums for statuses); `Report.to_json()` gives the dictionary
+written to report.json, whose keys and values are stable for scripts: per image ``focal_init``,
+``focal_status`` (the status as a sentence), ``focal_sigma``, ``focal_final``; per pair inliers,
+conditioning, status, f1, f2; the initial pair and why; models, registered images; options and
+stage timings.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from colmap_hartley.calibration import Calibration, FocalStatus, PairEstimate, PairStatus, SharingDecision
+from colmap_hartley.initial_pair import SeedChoice
+from colmap_hartley.statuses import describe
+
+__all__ = ["ImageSummary", "PairSummary", "Report", "build_report", "format_summary", "write_json"]
+
+REPORT_NAME = "report.json"
+
+
+def _fin(v, digits: int):
+    """A finite float rounded for the report, else None."""
+    return None if v is None or not math.isfinite(v) else round(float(v), digits)
+
+
+@dataclass
+class ImageSummary:
+    camera_id: int
+    width: int
+    height: int
+    focal_init: float | None  # pixels, before mapping (None: not identifiable)
+    focal_status: FocalStatus
+    focal_detail: str
+    focal_sigma: float | None  # relative, one standard deviation
+    focal_sigma_noise: float | None  # its match-noise part
+    focal_pairs: int  # usable pairs behind focal_init
+    focal_final: float | None  # after mapping, in the largest model holding the image
+    registered: bool
+
+    def to_json(self) -> dict:
+        return {"camera_id": self.camera_id, "width": self.width, "height": self.height,
+                "focal_init": _fin(self.focal_init, 3), "focal_status": describe(self.focal_status, self.focal_detail),
+                "focal_sigma": _fin(self.focal_sigma, 5), "focal_sigma_noise": _fin(self.focal_sigma_noise, 5),
+                "focal_pairs": self.focal_pairs, "focal_final": _fin(self.focal_final, 3),
+                "registered": self.registered}
+
+
+@dataclass
+class PairSummary:
+    estimate: PairEstimate
+    rms_sampson_px: float
+    homography_ratio: float
+
+    @property
+    def status(self) -> PairStatus:
+        return self.estimate.status
+
+    def to_json(self) -> dict:
+        e = self.estimate
+        return {"image1": e.name1, "image2": e.name2, "inliers": e.num_inliers, "status": e.status_text,
+                "conditioning": _fin(e.conditioning, 6), "f1": _fin(e.f1, 6), "f2": _fin(e.f2, 6),
+                "sigma1": _fin(e.sigma1, 6), "sigma2": _fin(e.sigma2, 6),
+                "resample_ok_fraction": round(e.ok_fraction, 3),
+                "pp_sensitivity1": _fin(e.pp_sensitivity[0], 6), "pp_sensitivity2": _fin(e.pp_sensitivity[1], 6),
+                "rms_sampson_px": _fin(self.rms_sampson_px, 6), "homography_ratio": _fin(self.homography_ratio, 6)}
+
+
+_SEED_WHY = ("the best score (points x angle^2 x (1 - homography ratio), halved for each unknown focal) "
+             "among the pairs with the most inliers")
+
+
+@dataclass
+class Report:
+    database: str
+    backup: str | None
+    output: str
+    images: dict[str, ImageSummary]
+    pairs: list[PairSummary]
+    camera_sharing: list[SharingDecision]
+    camera_groups: list[list[str]]
+    seed: SeedChoice
+    models: dict[str, dict]  # per model: num_reg_images, num_points3D, mean_reprojection_error
+    registered_images: int  # in the largest model
+    num_images: int
+    points3D: int
+    mean_reprojection_error: float | None
+    options: dict
+    export: dict | None = None  # files written by the export stage
+    timings_s: dict[str, float] = field(default_factory=dict)  # wall clock per stage
+    cpu_s: dict[str, float] = field(default_factory=dict)  # process CPU time (all threads) per stage
+    truth_focal: dict[str, float] | None = None  # the demo's true focal lengths
+
+    @property
+    def focal_recovered(self) -> bool:
+        """Whether any image got a focal length from the images (not only COLMAP's guess)."""
+        return any(im.focal_init is not None for im in self.images.values())
+
+    def to_json(self) -> dict:
+        s = self.seed.seed
+        out = {
+            "database": self.database, "backup": self.backup, "output": self.output,
+            "images": {n: im.to_json() for n, im in self.images.items()},
+            "pairs": [p.to_json() for p in self.pairs],
+            "camera_sharing": [d.text for d in self.camera_sharing], "camera_groups": self.camera_groups,
+            "initial_pair": None if s is None else {
+                "image1": s.name1, "image2": s.name2, "points": len(s.points3D),
+                "median_triangulation_angle_deg": round(s.median_angle_deg, 3),
+                "homography_ratio": round(s.homography_ratio, 3), "why": _SEED_WHY},
+            "initial_pair_candidates": [{"image1": c.name1, "image2": c.name2, "verdict": c.verdict_text,
+                                         "score": round(c.score, 3)} for c in self.seed.candidates[:10]],
+            "models": self.models,
+            "registered_images": self.registered_images, "num_images": self.num_images, "points3D": self.points3D,
+            "mean_reprojection_error": self.mean_reprojection_error,
+            "options": self.options,
+        }
+        if self.export is not None:
+            out["export"] = self.export
+        out["timings_s"] = self.timings_s
+        out["cpu_s"] = self.cpu_s
+        if self.truth_focal is not None:
+            out["truth_focal"] = self.truth_focal
+        return out
+
+    def write(self, output: Path) -> Path:
+        """OUTPUT/report.json, replaced atomically."""
+        return write_json(Path(output) / REPORT_NAME, self.to_json())
+
+
+def write_json(path: Path, data) -> Path:
+    """`data` as indented JSON at `path`, through a temporary file renamed into place (never half a file)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(data, fh, indent=2)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def build_report(*, database: Path, backup: Path | None, output: Path, images: dict, calibration: Calibration,
+                 pairs: list, seed: SeedChoice, model_summaries: dict[int, dict], options: dict) -> Report:
+    """The report from the stages' results: `images` the database records by name, `pairs` the
+    `pairs.PairGeometry` list, `model_summaries` `mapping.model_summary` of every model."""
+    final: dict[str, float] = {}
+    for i in sorted(model_summaries, key=lambda k: -model_summaries[k]["num_reg_images"]):
+        for name, v in model_summaries[i]["images"].items():
+            final.setdefault(name, v["focal"])
+    per_image = {}
+    for name, rec in images.items():
+        f = calibration.images[name]
+        per_image[name] = ImageSummary(rec.camera_id, rec.width, rec.height, f.focal, f.status, f.detail, f.sigma,
+                                       f.sigma_noise, f.num_pairs, final.get(name), name in final)
+    geometry = {(p.name1, p.name2): p for p in pairs}
+    pair_summaries = []
+    for e in calibration.pairs:
+        g = geometry.get((e.name1, e.name2))
+        pair_summaries.append(PairSummary(e, g.fit.rms_sampson_px if g else math.nan,
+                                          g.homography_ratio if g else math.nan))
+    best = max(model_summaries.values(), key=lambda m: m["num_reg_images"], default=None)
+    return Report(
+        database=str(database), backup=None if backup is None else str(backup), output=str(output),
+        images=per_image, pairs=pair_summaries, camera_sharing=list(calibration.sharing),
+        camera_groups=[g for g in calibration.groups if len(g) > 1], seed=seed,
+        models={str(i): {k: v for k, v in m.items() if k != "images"} for i, m in model_summaries.items()},
+        registered_images=0 if best is None else best["num_reg_images"], num_images=len(images),
+        points3D=0 if best is None else best["num_points3D"],
+        mean_reprojection_error=None if best is None else best["mean_reprojection_error"], options=options)
+
+
+def _fmt(v, spec="{:.1f}"):
+    return "-" if v is None else spec.format(v)
+
+
+def format_summary(report: Report) -> str:
+    """The readable account printed at the end of a run (with the demo's truth when it has one)."""
+    truth = report.truth_focal
+    lines = []
+    head = f"{'image':<24} {'focal_init':>10} {'sigma':>6} {'focal_final':>11}  status"
+    if truth:
+        head = (f"{'image':<24} {'true':>8} {'focal_init':>10} {'err':>6} {'sigma':>6} {'focal_final':>11} "
+                f"{'err':>6}  status")
+    lines.append(head)
+    for name, im in sorted(report.images.items()):
+        sig = _fmt(None if _fin(im.focal_sigma, 5) is None else 100 * im.focal_sigma, "{:.1f}%")
+        status = describe(im.focal_status, im.focal_detail) + ("" if im.registered else "; not registered")
+        if truth:
+            f = truth.get(name)
+            e1 = None if (f is None or im.focal_init is None) else 100 * (im.focal_init / f - 1)
+            e2 = None if (f is None or im.focal_final is None) else 100 * (im.focal_final / f - 1)
+            lines.append(f"{name[:24]:<24} {_fmt(f):>8} {_fmt(im.focal_init):>10} {_fmt(e1, '{:+.1f}%'):>6} "
+                         f"{sig:>6} {_fmt(im.focal_final):>11} {_fmt(e2, '{:+.1f}%'):>6}  {status}")
+        else:
+            lines.append(f"{name[:24]:<24} {_fmt(im.focal_init):>10} {sig:>6} {_fmt(im.focal_final):>11}  {status}")
+    counts: dict[str, int] = {}
+    for p in report.pairs:
+        counts[p.status.value] = counts.get(p.status.value, 0) + 1
+    lines.append("pairs: " + ", ".join(f"{n} {k}" for k, n in sorted(counts.items(), key=lambda kv: -kv[1])))
+    for decision in report.camera_sharing:
+        lines.append("cameras: " + decision.text)
+    s = report.seed.seed
+    if s is None:
+        lines.append("initial pair: none of ours fit (see report.json); COLMAP chose its own")
+    else:
+        lines.append(f"initial pair: {s.name1} + {s.name2} ({len(s.points3D)} points, median "
+                     f"triangulation angle {s.median_angle_deg:.1f} deg)")
+    lines.append(f"registered {report.registered_images}/{report.num_images} images, {report.points3D} points, "
+                 f"mean reprojection error {_fmt(report.mean_reprojection_error, '{:.2f}')} px")
+    lines.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in report.timings_s.items()))
+    exp = report.export or {}
+    lines.append(f"wrote {report.output}/sparse/, report.json" + (", points.ply" if exp.get("ply") else "")
+                 + (", points.png" if exp.get("png") else ""))
+    if report.backup:
+        lines.append(f"database backup: {report.backup}")
+    return "\n".join(lines)
+
