@@ -479,7 +479,7 @@ def focal_lengths_batch(
     *,
     scale=None,
     min_conditioning: float = DEFAULT_MIN_CONDITIONING,
-    refine: bool = True,
+    refine: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Hartley's focal lengths (section 3.3, steps 2-7) of many fundamental matrices at once.
 
@@ -490,7 +490,11 @@ def focal_lengths_batch(
             the two principal points from the origin, at least 1). Results do not depend on it
             beyond round-off; it makes the algebra well conditioned.
         min_conditioning: conditioning below which a pair is reported degenerate.
-        refine: repeat the computation on Q' = K2 Q K1 (end of section 3.2).
+        refine: repeat the computation on Q' = K2 Q K1 (end of section 3.2). Off by default: the
+            paper calls it a correction of round-off only, and measured on noise-free F it buys
+            nothing (median / max relative error 1.3e-15 / 4.8e-14 without, 8.9e-16 / 3.6e-14 with,
+            on general pairs; 9.2e-15 / 3.4e-12 and 7.8e-15 / 2.4e-12 at conditioning >= 0.01 near
+            degeneracy; scripts/bench_solver.py) at half the throughput.
 
     Returns:
         f1, f2: [N] focal lengths in pixels (NaN where status != 0),
@@ -519,7 +523,7 @@ def focal_lengths_batch(
 
 
 def focal_lengths(F, pp1, pp2, *, scale=None, min_conditioning: float = DEFAULT_MIN_CONDITIONING,
-                  refine: bool = True) -> FocalResult:
+                  refine: bool = False) -> FocalResult:
     """Hartley's two focal lengths from one fundamental matrix (see `focal_lengths_batch`).
 
     The same code as the batch, on Python floats: exactly the batch's numbers.

@@ -179,6 +179,37 @@ def throughput(seed: int, sizes: list[int]) -> list[str]:
 # ------------------------------------------------------------------------------------------ accuracy
 
 
+def refinement_pass(seed: int, n: int = 20_000) -> list[str]:
+    """What the refinement pass on Q' (end of section 3.2) buys: relative focal error of both passes
+    on exact F, by conditioning, general pairs and pairs whose optical axes nearly meet (camera 2 of
+    an "axes_intersect" pair turned by 1e-4 to 1e-1 rad). The paper: the revision "is necessary only
+    because of numerical round-off error and is not strictly necessary"."""
+    from colmap_hartley import synthetic
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    for kind in ("general", "near-degenerate"):
+        F, pp1, pp2, f1t, f2t = [], [], [], [], []
+        for _ in range(n):
+            sc = random_two_view(rng, kind="general" if kind == "general" else "axes_intersect", n_points=8)
+            R = sc.R if kind == "general" else synthetic.rotation_about(rng.normal(size=3),
+                                                                        10 ** rng.uniform(-4, -1)) @ sc.R
+            F.append(synthetic.fundamental_from_pose(sc.K1, sc.K2, R, sc.t))
+            pp1.append(sc.pp1), pp2.append(sc.pp2), f1t.append(sc.f1), f2t.append(sc.f2)
+        F, pp1, pp2, f1t, f2t = map(np.array, (F, pp1, pp2, f1t, f2t))
+        for refine in (False, True):
+            f1, f2, status, cond = focal_lengths_batch(F, pp1, pp2, refine=refine)
+            err = np.maximum(np.abs(f1 / f1t - 1), np.abs(f2 / f2t - 1))
+            for lo, hi in ((0, 1e-4), (1e-4, 1e-2), (1e-2, 1.0)):
+                m = (status == 0) & (cond >= lo) & (cond < hi)
+                if m.any():
+                    rows.append(f"| {kind} | {'with' if refine else 'without'} | [{lo:g}, {hi:g}) | {m.sum()} | "
+                                f"{np.median(err[m]):.1e} | {np.percentile(err[m], 99):.1e} | {err[m].max():.1e} |")
+    return ["", "Refinement pass on Q' (noise-free F, relative focal error):", "",
+            "| pairs | refinement pass | conditioning | n | median | 99th pct | max |",
+            "| --- | --- | --- | --- | --- | --- | --- |", *rows]
+
+
 def _poselib_iterative(F, scene):
     import poselib
 
@@ -302,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["# Focal solver benchmark", "", *environment_lines(), ""]
     print("\n".join(lines), flush=True)
     if not args.skip_throughput:
-        t = ["## (a) Throughput, one core", "", *throughput(args.seed, sorted(args.sizes)), ""]
+        t = ["## (a) Throughput, one core", "", *throughput(args.seed, sorted(args.sizes)),
+             *refinement_pass(args.seed), ""]
         print("\n".join(t), flush=True)
         lines += t
     if not args.skip_accuracy:
