@@ -28,6 +28,7 @@ from enum import StrEnum
 import numpy as np
 
 from colmap_hartley import geometry, hartley
+from colmap_hartley.principal import PrincipalPointMode, PrincipalPointPrior, principal_point_priors
 from colmap_hartley.statuses import describe
 from colmap_hartley.validation import OptionError, check_fields
 
@@ -52,6 +53,7 @@ class PairStatus(StrEnum):
     PLANAR = "degenerate: planar scene or pure rotation"
     ILL_CONDITIONED = "ill-conditioned"  # optical axes nearly coplanar, or unstable under resampling
     IMPLAUSIBLE = "implausible focal length"
+    NOT_SEPARABLE = "distortion and focal not separable"  # the lens's uncertainty alone moves the focal
 
 
 class FocalStatus(StrEnum):
@@ -79,8 +81,11 @@ class CalibrationOptions:
     # How far the principal point may be from the image centre (std, a fraction of the larger side).
     # Each pair's sensitivity to it (by finite differences) is propagated into the reported focal
     # sigma: near-degenerate pairs turn a small error there into a large one in the focal length.
-    # It only informs the uncertainty (weighting or gating pairs by it made the fit worse).
+    # It only informs the uncertainty (weighting or gating pairs by it made the fit worse). That is
+    # for images of a camera's size; others may be cropped (`principal`), and with "auto" their
+    # principal point may be anywhere in the image; "centre" / "unknown" say it for every image.
     principal_point_sigma: float = 0.01
+    principal_point: PrincipalPointMode = PrincipalPointMode.AUTO
     # A pair's focal lengths are used only when this fraction of its resamples also gives real ones...
     min_ok_fraction: float = 0.8
     # ... and their spread (std of log f, ~ relative error) is below this.
@@ -93,13 +98,13 @@ class CalibrationOptions:
     # A pair whose inliers a homography explains this well is a plane or a pure rotation: F, and so
     # the focal lengths, are not determined by it.
     max_homography_ratio: float = 0.9
-    # Sharing one focal among images of one size: "auto" when the pairs allow it.
-    share: ShareMode = "auto"
-    # "auto" shares when the chi-square increase per merged image of the shared fit over the
-    # separate one is below this (about 1 when they are one camera).
-    share_max_chi2: float = 4.0
-    # ... or when the separate estimates agree this closely (std of log f): the bootstraps miss
-    # some errors (principal point, distortion), so a tight chi-square alone would split one camera.
+    # Sharing one focal among images of one size: "auto" only on positive evidence that they are one
+    # camera: the separate estimates agree within `share_max_spread` (std of log f), over at least
+    # three identified images (or two whose own sigmas are that tight). Noise only widens a spread,
+    # so a small spread bounds the true one; a chi-square that does not reject the merge is no such
+    # evidence (ten 1536x1024 photos at their own zoom, focal spread 28 %, passed it). A merge is
+    # checked again after mapping (`selection`).
+    share: ShareMode = ShareMode.AUTO
     share_max_spread: float = 0.02
     # When no image of a size class is identified pair by pair, one focal shared by the class is
     # fitted to all its pairs at once (equal focal lengths are identifiable where two free ones are
@@ -118,7 +123,7 @@ class CalibrationOptions:
     def __post_init__(self):
         check_fields(self, non_negative=("bootstrap_samples", "principal_point_sigma", "min_conditioning",
                                          "min_inliers", "min_pair_sigma"),
-                     positive=("max_pair_sigma", "share_max_chi2", "share_max_spread", "max_shared_sigma"),
+                     positive=("max_pair_sigma", "share_max_spread", "max_shared_sigma"),
                      fractions=("min_ok_fraction", "max_homography_ratio", "min_shared_agreement"))
         lo, hi = self.focal_bounds
         if not 0 < lo < hi:
@@ -135,6 +140,7 @@ class PairInput:
     x1: np.ndarray
     x2: np.ndarray
     homography_ratio: float = 0.0  # fraction of the inliers one homography also explains
+    not_separable: str = ""  # why distortion and focal cannot be told apart in this pair ("" when they can)
 
 
 @dataclass(frozen=True)
@@ -186,6 +192,7 @@ class ImageFocal:
     group: int = -1  # camera group index in Calibration.groups
     sigma_noise: float = np.inf  # the part of `sigma` due to match noise (principal point known)
     detail: str = ""
+    principal_point: PrincipalPointPrior | None = None  # where its focal assumes the principal point
 
     @property
     def status_text(self) -> str:
@@ -273,7 +280,9 @@ def solve_pairs(pairs: list[PairInput], images: dict[str, ImageInput], options: 
         max_side2 = max(images[p.name2].width, images[p.name2].height)
         lo_b, hi_b = options.focal_bounds
         ok = st is PairStatus.OK
-        if n_in < options.min_inliers:
+        if p.not_separable:
+            st, detail = PairStatus.NOT_SEPARABLE, p.not_separable
+        elif n_in < options.min_inliers:
             st, detail = PairStatus.TOO_FEW_INLIERS, f"({n_in} < {options.min_inliers})"
         elif p.homography_ratio > options.max_homography_ratio:
             st, detail = PairStatus.PLANAR, f"({p.homography_ratio:.0%} of the inliers fit one homography)"
@@ -322,9 +331,35 @@ class GroupFit:
     sigma_noise: dict[int, float] = field(default_factory=dict)  # match noise alone
 
 
+@dataclass
+class Nuisance:
+    """An error source that moves several pairs' focal estimates together (principal points, lens
+    distortion): per pair the derivatives of (log f1, log f2) by some of its parameters, and the
+    parameters' covariance. The fit must not count those pairs as independent evidence about it."""
+
+    jacobians: dict[tuple[str, str], tuple[np.ndarray, list]]  # pair -> (J [2, k], parameter keys [k])
+    cov: np.ndarray  # [m, m]
+    index: dict  # parameter key -> row of cov
+
+
+def principal_point_nuisance(estimates: list[PairEstimate], group_of: dict[str, int],
+                             pp_sigma_px: dict[str, tuple[float, float]]) -> Nuisance:
+    """The principal points, independent per camera group (the images of a shared camera move
+    together), with std `pp_sigma_px` (pixels, per image, x and y)."""
+    keys = sorted({(group_of[n], axis) for n in group_of for axis in (0, 1)})
+    index = {k: i for i, k in enumerate(keys)}
+    var = np.zeros(len(keys))
+    for n, g in group_of.items():
+        for axis in (0, 1):
+            var[index[(g, axis)]] = pp_sigma_px.get(n, (0.0, 0.0))[axis] ** 2
+    jac = {(e.name1, e.name2): (e.pp_jacobian, [(group_of[e.name1], 0), (group_of[e.name1], 1),
+                                                (group_of[e.name2], 0), (group_of[e.name2], 1)])
+           for e in estimates if e.pp_jacobian is not None}
+    return Nuisance(jac, np.diag(var), index)
+
+
 def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: dict[int, float],
-               pp_sigma_px: dict[str, float] | None = None, iterations: int = 20,
-               cauchy: float = 3.0) -> GroupFit:
+               nuisances: list[Nuisance] = (), iterations: int = 20, cauchy: float = 3.0) -> GroupFit:
     """Generalised least squares of log f over the usable pairs, one unknown per free group.
 
     Each usable pair p between groups a and b measures (log f_a, log f_b) = (l1, l2) with the
@@ -332,10 +367,10 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     with Cauchy weights w_p on the Mahalanobis distance (IRLS). Groups in `fixed` (user priors,
     log f known) enter as constants. Groups reached by no usable pair are left out of the result.
 
-    The weights come from the bootstrap (match noise) only. The principal points' uncertainty
-    (`pp_sigma_px`, std in pixels per image) is propagated through the same linear solution,
-    image by image, and added to the reported sigma: an error of one image's principal point moves
-    all of its pairs together, which the fit must not count as independent evidence.
+    The weights come from the bootstrap (match noise) only. Each nuisance (principal points,
+    distortion) is propagated through the same linear solution and added to the reported sigma:
+    an error of one image's principal point moves all of its pairs together, which the fit must
+    not count as independent evidence.
     """
     use = [e for e in estimates if e.usable]
     free = sorted({group_of[n] for e in use for n in (e.name1, e.name2)} - set(fixed))
@@ -377,21 +412,18 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     Hinv = np.linalg.pinv(H)
     cov_theta = Hinv * max(1.0, chi2 / dof)  # scatter beyond the bootstraps widens it
     sig_noise = np.sqrt(np.maximum(np.diag(cov_theta), 0.0))
-    if pp_sigma_px:
-        # theta = H^-1 sum_p A_p^T w_p S_p^-1 (meas_p - c_p), linear in each pair's measurement,
-        # whose derivative by the principal point of image `name` is the pair's Jacobian block.
-        # One principal point per camera group: the images of a shared camera move together.
-        gain = np.einsum("ab,p,pjb,pjk->pak", Hinv, w, A, info)  # [P, free, 2]
-        deriv: dict[int, np.ndarray] = {}
+    # theta = H^-1 sum_p A_p^T w_p S_p^-1 (meas_p - c_p), linear in each pair's measurement, whose
+    # derivative by a nuisance parameter is the pair's Jacobian column: D = d theta / d parameters.
+    gain = np.einsum("ab,p,pjb,pjk->pak", Hinv, w, A, info)  # [P, free, 2]
+    for nu in nuisances:
+        D = np.zeros((len(free), len(nu.index)))
         for k, e in enumerate(use):
-            if e.pp_jacobian is None or not np.all(np.isfinite(e.pp_jacobian)):
+            J, keys = nu.jacobians.get((e.name1, e.name2), (None, ()))
+            if J is None or not np.all(np.isfinite(J)):
                 continue
-            for name, cols in ((e.name1, slice(0, 2)), (e.name2, slice(2, 4))):
-                d = gain[k] @ e.pp_jacobian[:, cols] * pp_sigma_px.get(name, 0.0)
-                g = group_of[name]
-                deriv[g] = deriv.get(g, 0.0) + d
-        for d in deriv.values():
-            cov_theta += d @ d.T
+            for col, key in enumerate(keys):
+                D[:, nu.index[key]] += gain[k] @ J[:, col]
+        cov_theta += D @ nu.cov @ D.T
     sig = np.sqrt(np.maximum(np.diag(cov_theta), 0.0))
     return GroupFit({g: float(np.exp(theta[i])) for g, i in index.items()},
                     {g: float(sig[i]) for g, i in index.items()}, chi2, dof, w,
@@ -441,7 +473,8 @@ def group_cameras(estimates: list[PairEstimate], images: dict[str, ImageInput],
             joint = fit_focals(estimates, joint_of, fixed)
             per_merge = (joint.chi2 - separate.chi2) / (len(known) - 1)
             spread = float(np.std(np.log([separate.focal[gi] for gi in known])))
-            share = per_merge <= options.share_max_chi2 or spread <= options.share_max_spread
+            tight = len(known) >= 3 or max(separate.sigma[gi] for gi in known) <= options.share_max_spread
+            share = spread <= options.share_max_spread and tight
             verdict = "share one camera" if share else "are different cameras (or a zoom)"
             notes.append(SharingDecision(
                 label, SharingVerdict.SHARED if share else SharingVerdict.SEPARATE,
@@ -518,14 +551,19 @@ def pooled_shared_focal(pairs: list[PairInput], images: dict[str, ImageInput], n
 
 
 def calibrate(pairs: list[PairInput], images: dict[str, ImageInput], options: CalibrationOptions, *,
-              seed: int) -> Calibration:
-    """Per-image focal lengths from the pairs, with status, uncertainty and camera sharing."""
+              seed: int, nuisances: list[Nuisance] = ()) -> Calibration:
+    """Per-image focal lengths from the pairs, with status, uncertainty and camera sharing.
+    `nuisances` beyond the principal points (lens distortion) widen the reported sigmas."""
     estimates = solve_pairs(pairs, images, options, seed=seed)
     groups, notes = group_cameras(estimates, images, options)
     group_of = {n: g for g, members in enumerate(groups) for n in members}
     fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
-    pp_sigma = {n: options.principal_point_sigma * max(im.width, im.height) for n, im in images.items()}
-    fit = fit_focals(estimates, group_of, fixed, pp_sigma)
+    pp_prior = principal_point_priors({n: (im.width, im.height) for n, im in images.items()},
+                                      {n: im.pp for n, im in images.items()}, options.principal_point_sigma,
+                                      options.principal_point)
+    pp_sigma = {n: p.sigma_px for n, p in pp_prior.items()}
+    fit = fit_focals(estimates, group_of, fixed, [principal_point_nuisance(estimates, group_of, pp_sigma),
+                                                  *nuisances])
     # Size classes none of whose images the pairs identify: one shared focal from all their pairs.
     merged: dict[frozenset, tuple[float, float, int] | None] = {}
     if options.share is not ShareMode.NEVER:
@@ -555,7 +593,8 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput], options: Ca
         groups = [g for g in groups if not any(set(g) <= m for m in merged)] + [sorted(m) for m in merged]
         group_of = {n: g for g, members in enumerate(groups) for n in members}
         fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
-        fit = fit_focals(estimates, group_of, fixed, pp_sigma)
+        fit = fit_focals(estimates, group_of, fixed, [principal_point_nuisance(estimates, group_of, pp_sigma),
+                                                      *nuisances])
     pooled = {group_of[next(iter(m))]: r for m, r in merged.items() if r is not None}
     unidentified_shared = {group_of[next(iter(m))] for m, r in merged.items() if r is None}
     usable_pairs = {n: 0 for n in images}
@@ -576,8 +615,7 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput], options: Ca
                 # "shared": known only through its camera group
                 status, detail = (FocalStatus.OK if k else FocalStatus.SHARED), ""
                 if fit.sigma[g] > options.max_pair_sigma:
-                    status = FocalStatus.WEAK
-                    detail = f"uncertain by {fit.sigma[g]:.0%} (near-degenerate pairs, principal point)"
+                    status, detail = FocalStatus.WEAK, _weak_detail(fit.sigma[g], pp_prior[n], len(images))
                 out[n] = ImageFocal(n, fit.focal[g], fit.sigma[g], status, k, g, fit.sigma_noise[g], detail)
             elif g in unidentified_shared:
                 out[n] = ImageFocal(n, None, np.inf, FocalStatus.UNIDENTIFIABLE, 0, g,
@@ -586,4 +624,15 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput], options: Ca
             else:
                 out[n] = ImageFocal(n, None, np.inf, FocalStatus.UNIDENTIFIABLE, 0, g,
                                     detail="no well-conditioned pair")
+            out[n].principal_point = pp_prior[n]
     return Calibration(out, estimates, groups, notes)
+
+
+def _weak_detail(sigma: float, prior: PrincipalPointPrior, num_images: int) -> str:
+    """Why a focal is weak: near-degenerate pairs and the principal point's assumed error, or a
+    principal point that may be anywhere (a cropped photo)."""
+    by = f"{sigma:.0%}" if sigma <= 1.0 else "more than 100 %"
+    if prior.source.known:
+        return f"uncertain by {by} (near-degenerate pairs, principal point)"
+    two = "; two views cannot determine a principal point" if num_images == 2 else ""
+    return f"uncertain by {by} (principal point unknown: {prior.reason}{two})"

@@ -59,6 +59,7 @@ __all__ = [
     "read_snapshot",
     "read_verified_pairs",
     "share_camera",
+    "split_camera",
     "upgrade_database",
     "write_calibration",
     "write_focal_lengths",
@@ -627,6 +628,45 @@ def _share_camera(conn: sqlite3.Connection, p: Path, names: list[str]) -> tuple[
     return int(target), len(old_cameras)
 
 
+def split_camera(db_path: str | os.PathLike[str], names: Iterable[str], *, timeout: float = 10.0) -> dict[str, int]:
+    """The inverse of :func:`share_camera`: of the named images, which share one camera, the first
+    (sorted by name) keeps it and every other gets its own copy (model, size, parameters and prior
+    flag) with its own trivial rig, its frame moved there. One transaction. Returns name -> camera id."""
+    p = Path(db_path)
+    check_database(p)
+    names = sorted(set(names))
+    camera_sensor = int(pycolmap.SensorType.CAMERA.value)
+    out: dict[str, int] = {}
+    with _write_transaction(p, timeout) as conn:
+        rows = []
+        for name in names:
+            row = conn.execute("SELECT image_id, camera_id FROM images WHERE name = ?", (name,)).fetchone()
+            if row is None:
+                raise DatabaseError(f"image {name!r} is not in database {p} (re-run feature extraction)")
+            rows.append(row)
+        if len({r[1] for r in rows}) != 1:
+            raise DatabaseError(f"images to split do not share one camera in {p}")
+        source = rows[0][1]
+        model, width, height, params, prior = conn.execute(
+            "SELECT model, width, height, params, prior_focal_length FROM cameras WHERE camera_id = ?",
+            (source,)).fetchone()
+        out[names[0]] = int(source)
+        for name, (image_id, _) in zip(names[1:], rows[1:]):
+            cam = conn.execute("INSERT INTO cameras (model, width, height, params, prior_focal_length) "
+                               "VALUES (?, ?, ?, ?, ?)", (model, width, height, params, prior)).lastrowid
+            rig = conn.execute("INSERT INTO rigs (ref_sensor_id, ref_sensor_type) VALUES (?, ?)",
+                               (cam, camera_sensor)).lastrowid
+            (frame_id,) = conn.execute("SELECT frame_id FROM frame_data WHERE data_id = ? AND sensor_type = ?",
+                                       (image_id, camera_sensor)).fetchone()
+            conn.execute("UPDATE images SET camera_id = ? WHERE image_id = ?", (cam, image_id))
+            conn.execute("UPDATE frame_data SET sensor_id = ? WHERE data_id = ? AND sensor_type = ?",
+                         (cam, image_id, camera_sensor))
+            conn.execute("UPDATE frames SET rig_id = ? WHERE frame_id = ?", (rig, frame_id))
+            out[name] = int(cam)
+    logger.info("%d image(s) of camera %d now have a camera each", len(names), source)
+    return out
+
+
 def share_camera(
     db_path: str | os.PathLike[str],
     names: Iterable[str],
@@ -666,34 +706,52 @@ def share_camera(
     return target
 
 
+def _write_k1(conn: sqlite3.Connection, p: Path, k1: Mapping[int, float]) -> None:
+    """The first radial parameter of each camera (SIMPLE_RADIAL, RADIAL: params[3]), inside an open
+    transaction; cameras with a user prior focal length, and other models, are left as they are."""
+    for cam_id in sorted(k1):
+        model_id, params_blob, prior = conn.execute(
+            "SELECT model, params, prior_focal_length FROM cameras WHERE camera_id = ?", (cam_id,)).fetchone()
+        model = _model_name(model_id)
+        if prior or model not in ("SIMPLE_RADIAL", "RADIAL"):
+            continue
+        params = np.frombuffer(params_blob, dtype="<f8").copy()
+        params[3] = float(k1[cam_id])
+        conn.execute("UPDATE cameras SET params = ? WHERE camera_id = ?", (params.astype("<f8").tobytes(), cam_id))
+
+
 def write_calibration(
     db_path: str | os.PathLike[str],
     groups: Iterable[Iterable[str]],
     focals: Mapping[str, float],
+    k1: Mapping[str, float] | None = None,
     *,
     timeout: float = 10.0,
 ) -> tuple[list[int], dict[str, ImageRecord]]:
     """The calibration stage's writes, in ONE transaction: each group of image names is moved onto
     one camera (:func:`share_camera`), then the focal length of each named image (pixels) is written
-    into its camera (:func:`write_focal_lengths`, ``set_prior=False``; user priors are kept).
+    into its camera (:func:`write_focal_lengths`, ``set_prior=False``; user priors are kept), and its
+    radial distortion ``k1`` (COLMAP's SIMPLE_RADIAL / RADIAL first radial parameter).
 
     Returns (the camera ids whose user prior was kept, the images as they are now).
     """
     p = Path(db_path)
     check_database(p)
     _check_focals(focals)
+    if k1 and not all(math.isfinite(v) for v in k1.values()):
+        raise ValueError(f"radial distortion must be finite, got {dict(k1)}")
     with _write_transaction(p, timeout) as conn:
         for group in groups:
             names = sorted(set(group))
             if len(names) > 1:
                 _share_camera(conn, p, names)
         camera_of = dict(conn.execute("SELECT name, camera_id FROM images"))
-        by_camera = {}
-        for name, f in focals.items():
-            if name not in camera_of:
-                raise DatabaseError(f"image {name!r} is not in database {p} (re-run feature extraction)")
-            by_camera[camera_of[name]] = f
+        missing = sorted(set(focals) - set(camera_of))
+        if missing:
+            raise DatabaseError(f"image {missing[0]!r} is not in database {p} (re-run feature extraction)")
+        by_camera = {camera_of[n]: f for n, f in focals.items()}
         skipped = _write_focals(conn, p, by_camera, set_prior=False, overwrite_priors=False)
+        _write_k1(conn, p, {camera_of[n]: v for n, v in (k1 or {}).items() if n in camera_of})
     if skipped:
         logger.info("kept the user's prior focal length of camera(s) %s", skipped)
     logger.info("wrote %d focal length(s) to %s", len(by_camera) - len(skipped), p)

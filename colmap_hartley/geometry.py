@@ -13,6 +13,7 @@ import numpy as np
 
 __all__ = [
     "eight_point",
+    "epipolar_rows",
     "homogeneous",
     "intrinsics",
     "look_at",
@@ -95,7 +96,7 @@ def unit(F: np.ndarray) -> np.ndarray:
     return F / np.linalg.norm(F, axis=(-2, -1), keepdims=True)
 
 
-def _epipolar_rows(y1: np.ndarray, y2: np.ndarray) -> np.ndarray:
+def epipolar_rows(y1: np.ndarray, y2: np.ndarray) -> np.ndarray:
     """Rows [N, 9] of the linear system of eq. (8): (y2, 1)^T F (y1, 1) = 0 for points y1, y2 [N, 2],
     F flattened row-major."""
     return np.column_stack([y2[:, [0]] * y1, y2[:, [0]], y2[:, [1]] * y1, y2[:, [1]], y1, np.ones(len(y1))])
@@ -110,7 +111,7 @@ def eight_point(x1: np.ndarray, x2: np.ndarray, weights: np.ndarray | None = Non
     [B, 3, 3]. No check of N or of finiteness: callers validate their input.
     """
     T1, T2 = normalising_transform(x1), normalising_transform(x2)
-    A = _epipolar_rows(x1 @ T1[:2, :2].T + T1[:2, 2], x2 @ T2[:2, :2].T + T2[:2, 2])
+    A = epipolar_rows(x1 @ T1[:2, :2].T + T1[:2, 2], x2 @ T2[:2, :2].T + T2[:2, 2])
     if weights is not None and np.ndim(weights) == 2:
         M = np.einsum("bn,ni,nj->bij", weights, A, A)  # weighted normal equations, [B, 9, 9]
         Fn = rank2(np.linalg.eigh(M)[1][:, :, 0].reshape(-1, 3, 3))

@@ -509,13 +509,17 @@ def run_mapping(db_path: Path, image_dir: Path, output: Path, init_rec: pycolmap
 
 def model_summary(rec: pycolmap.Reconstruction) -> dict:
     """What the report needs of a model: counts, reprojection error, per registered image its focal
-    length (pixels; mean of fx, fy) and camera id, keyed by image name."""
+    length (pixels; mean of fx, fy), principal point, first distortion parameter (None without one)
+    and camera id, keyed by image name."""
     images = {}
     for image in rec.images.values():
         if not image.has_pose:
             continue
         cam = rec.cameras[image.camera_id]
+        extra = list(cam.extra_params_idxs())
         images[image.name] = {"focal": float(np.mean([cam.params[i] for i in cam.focal_length_idxs()])),
+                              "pp": [float(cam.principal_point_x), float(cam.principal_point_y)],
+                              "k1": float(cam.params[extra[0]]) if extra else None,
                               "camera_id": int(image.camera_id)}
     return {
         "num_reg_images": int(rec.num_reg_images()),

@@ -21,6 +21,8 @@ from colmap_hartley.fundamental import FundamentalOptions
 from colmap_hartley.initial_pair import InitialPairOptions
 from colmap_hartley.mapping import MappingOptions
 from colmap_hartley.matching import MatchingOptions
+from colmap_hartley.radial import DistortionOptions
+from colmap_hartley.selection import SelectionOptions
 from colmap_hartley.validation import OptionError, check_fields
 
 __all__ = ["ConfigError", "InitOptions", "as_dict", "load_options"]
@@ -31,9 +33,11 @@ class InitOptions:
     features: FeatureOptions = field(default_factory=FeatureOptions)
     matching: MatchingOptions = field(default_factory=MatchingOptions)
     fundamental: FundamentalOptions = field(default_factory=FundamentalOptions)
+    distortion: DistortionOptions = field(default_factory=DistortionOptions)
     calibration: CalibrationOptions = field(default_factory=CalibrationOptions)
     initial_pair: InitialPairOptions = field(default_factory=InitialPairOptions)
     mapping: MappingOptions = field(default_factory=MappingOptions)
+    selection: SelectionOptions = field(default_factory=SelectionOptions)
     export: ExportOptions = field(default_factory=ExportOptions)
     num_threads: int = 2  # for COLMAP's extraction, matching and mapping
     seed: int = 0  # every random choice (RANSAC, bootstrap, COLMAP): runs are repeatable

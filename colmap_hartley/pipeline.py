@@ -29,7 +29,7 @@ from pathlib import Path
 import pycolmap
 from tqdm import tqdm
 
-from colmap_hartley import calibration, database, features, initial_pair, mapping, matching, pairs
+from colmap_hartley import calibration, database, features, initial_pair, lens, mapping, matching, pairs, selection
 from colmap_hartley.options import InitOptions, as_dict
 from colmap_hartley.report import REPORT_NAME, Report, build_report
 
@@ -173,17 +173,19 @@ def image_inputs(images: dict[str, database.ImageRecord]) -> dict[str, calibrati
     }
 
 
-def calibrate(geometries: list[pairs.PairGeometry], images_in: dict[str, calibration.ImageInput],
-              options: InitOptions) -> calibration.Calibration:
-    calib = calibration.calibrate(
-        [calibration.PairInput(p.name1, p.name2, p.F, p.x1, p.x2, p.homography_ratio) for p in geometries],
-        images_in, options.calibration, seed=options.seed)
+def calibrate(snap: database.Snapshot, observed: list[pairs.PairGeometry],
+              images_in: dict[str, calibration.ImageInput], options: InitOptions,
+              progress: bool) -> lens.LensCalibration:
+    """Distortion per image (for radial camera models), then the focal lengths (`lens`)."""
+    result = lens.calibrate(snap, observed, images_in, options.calibration, options.fundamental,
+                            options.distortion, seed=options.seed, progress=progress)
+    calib = result.calibration
     unknown = sorted(n for n, f in calib.images.items() if f.focal is None)
     if unknown:
         logger.warning("%d of %d images have no identifiable focal length (their pairs are degenerate or "
                        "ill-conditioned, see report.json); they keep COLMAP's default guess 1.2 x max(w, h) "
                        "and its bundle adjustment decides", len(unknown), len(images_in))
-    return calib
+    return result
 
 
 def default_focal(width: int, height: int) -> float:
@@ -212,11 +214,14 @@ def choose_seed(geometries: list[pairs.PairGeometry], calib: calibration.Calibra
     return choice
 
 
-def write_calibration(db_path: Path, calib: calibration.Calibration) -> dict[str, database.ImageRecord]:
-    """Shared cameras and focal lengths into the database, one transaction; the images as they are now."""
+def write_calibration(db_path: Path, result: lens.LensCalibration) -> dict[str, database.ImageRecord]:
+    """Shared cameras, focal lengths and radial distortion (k1) into the database, one transaction;
+    the images as they are now."""
+    calib = result.calibration
     focals = {n: f.focal for n, f in calib.images.items()
               if f.focal is not None and f.status is not calibration.FocalStatus.PRIOR}
-    skipped, images = database.write_calibration(db_path, calib.groups, focals)
+    k1 = {n: v.k1 for n, v in result.lenses.items() if calib.images[n].status is not calibration.FocalStatus.PRIOR}
+    skipped, images = database.write_calibration(db_path, calib.groups, focals, k1)
     if skipped:
         logger.info("cameras with a user prior were kept: %s", skipped)
     return images
@@ -247,6 +252,40 @@ def build_seed_model(db_path: Path, snap: database.Snapshot, images: dict[str, d
     return rec
 
 
+def _write_split(db_path: Path, model: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
+    """The cameras the selection split, into the database (one transaction per shared camera); the
+    model with the database's new camera ids, so that COLMAP's mapper can continue from it."""
+    db = database.read_images(db_path)
+    by_db_camera: dict[int, list] = {}
+    for im in model.images.values():
+        by_db_camera.setdefault(db[im.name].camera_id, []).append(im)
+    cameras, camera_of = {}, {}
+    for ims in by_db_camera.values():
+        if len({im.camera_id for im in ims}) > 1:
+            ids = database.split_camera(db_path, [im.name for im in ims])
+            for im in ims:
+                camera_of[im.image_id] = ids[im.name]
+                cameras[ids[im.name]] = model.cameras[im.camera_id]
+    return selection.reassign_cameras(model, cameras, camera_of)
+
+
+def select(db_path: Path, output: Path, result: mapping.MappingResult, options: InitOptions,
+           num_images: int) -> selection.Selection | None:
+    """After mapping: split shared cameras and free principal points where the data ask for it, on the
+    largest model (`selection`), which is rewritten in OUTPUT/sparse/<i>. None when not run."""
+    best = result.best
+    if not options.selection.enabled or best is None or num_images < 3:
+        return None
+    index = next(i for i, m in result.models.items() if m is best)
+    sel = selection.select_model(best, options.selection, num_threads=options.num_threads, seed=options.seed,
+                                 write_split=lambda m: _write_split(db_path, m), db_path=db_path)
+    for d in sel.decisions:
+        logger.info("model selection, %s: %s (%s)", d.what, d.choice, d.why)
+    result.models[index] = sel.model
+    mapping.write_reconstruction(sel.model, output / "sparse" / str(index))
+    return sel
+
+
 def export_model(rec: pycolmap.Reconstruction, output: Path, options: InitOptions) -> dict:
     from colmap_hartley import export
 
@@ -267,10 +306,13 @@ class _Calibrated:
 
     backup: Path | None
     snap: database.Snapshot
-    geometries: list[pairs.PairGeometry]
+    lens: lens.LensCalibration
     images_in: dict[str, calibration.ImageInput]
-    calib: calibration.Calibration
     seed: initial_pair.SeedChoice
+
+    @property
+    def calib(self) -> calibration.Calibration:
+        return self.lens.calibration
 
 
 def _up_to_seed(db_path: Path, image_path: Path | None, output: Path, options: InitOptions,
@@ -286,19 +328,19 @@ def _up_to_seed(db_path: Path, image_path: Path | None, output: Path, options: I
     with timings.stage("read"):
         snap = read(db_path, options)
     with timings.stage("pairs"):
-        geometries = estimate_pairs(snap, options, progress)
+        observed = estimate_pairs(snap, options, progress)
     with timings.stage("calibrate"):
         images_in = image_inputs(snap.images)
-        calib = calibrate(geometries, images_in, options)
+        result = calibrate(snap, observed, images_in, options, progress)
     with timings.stage("seed"):
-        seed = choose_seed(geometries, calib, images_in, options)
-    return _Calibrated(backup, snap, geometries, images_in, calib, seed)
+        seed = choose_seed(result.geometries, result.calibration, images_in, options)
+    return _Calibrated(backup, snap, result, images_in, seed)
 
 
 def _report(db_path: Path, output: Path, c: _Calibrated, images: dict, model_summaries: dict,
-            options: InitOptions) -> Report:
-    return build_report(database=db_path, backup=c.backup, output=output, images=images, calibration=c.calib,
-                        pairs=c.geometries, seed=c.seed, model_summaries=model_summaries, options=as_dict(options))
+            options: InitOptions, chosen: selection.Selection | None = None) -> Report:
+    return build_report(database=db_path, backup=c.backup, output=output, images=images, lens=c.lens,
+                        seed=c.seed, model_summaries=model_summaries, options=as_dict(options), selection=chosen)
 
 
 def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bool, progress: bool, *,
@@ -309,18 +351,22 @@ def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bo
     timings = Timings()
     c = _up_to_seed(db_path, image_path, output, options, overwrite, progress, timings)
     with timings.stage("write"):
-        images = write_calibration(db_path, c.calib)
+        images = write_calibration(db_path, c.lens)
         rec = build_seed_model(db_path, c.snap, images, c.seed, c.calib, c.images_in, output,
                                options) if reconstruct else None
-    result = mapping.MappingResult({})
+    result, chosen = mapping.MappingResult({}), None
     if reconstruct:
         with timings.stage("map"):
             result = mapping.run_mapping(db_path, image_path if image_path is not None else db_path.parent,
                                          output, rec, images, options.mapping, num_threads=options.num_threads,
                                          seed=options.seed, progress=progress)
+        with timings.stage("select"):
+            chosen = select(db_path, output, result, options, len(images))
+            if chosen is not None:
+                images = database.read_images(db_path)
     with timings.stage("export"):
         report = _report(db_path, output, c, images,
-                         {i: mapping.model_summary(m) for i, m in result.models.items()}, options)
+                         {i: mapping.model_summary(m) for i, m in result.models.items()}, options, chosen)
         if result.best is not None:
             report.export = export_model(result.best, output, options)
     timings.set_on(report)

@@ -16,8 +16,12 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from colmap_hartley.calibration import Calibration, FocalStatus, PairEstimate, PairStatus, SharingDecision
+from colmap_hartley.calibration import FocalStatus, PairEstimate, PairStatus, SharingDecision
 from colmap_hartley.initial_pair import SeedChoice
+from colmap_hartley.lens import ImageLens, LensCalibration
+from colmap_hartley.principal import PrincipalPointPrior
+from colmap_hartley.radial import PairDistortion
+from colmap_hartley.selection import Selection
 from colmap_hartley.statuses import describe
 
 __all__ = ["ImageSummary", "PairSummary", "Report", "build_report", "format_summary", "write_json"]
@@ -43,13 +47,31 @@ class ImageSummary:
     focal_pairs: int  # usable pairs behind focal_init
     focal_final: float | None  # after mapping, in the largest model holding the image
     registered: bool
+    lens: ImageLens | None = None  # radial distortion before mapping (None: not estimated)
+    principal_point: PrincipalPointPrior | None = None  # where focal_init assumes it
+    final: dict | None = None  # after mapping (largest model holding it): pp, k1, camera_id
+    pp_decision: dict | None = None  # the selection's verdict on its camera's principal point
 
     def to_json(self) -> dict:
-        return {"camera_id": self.camera_id, "width": self.width, "height": self.height,
-                "focal_init": _fin(self.focal_init, 3), "focal_status": describe(self.focal_status, self.focal_detail),
-                "focal_sigma": _fin(self.focal_sigma, 5), "focal_sigma_noise": _fin(self.focal_sigma_noise, 5),
-                "focal_pairs": self.focal_pairs, "focal_final": _fin(self.focal_final, 3),
-                "registered": self.registered}
+        out = {"camera_id": self.camera_id, "width": self.width, "height": self.height,
+               "focal_init": _fin(self.focal_init, 3), "focal_status": describe(self.focal_status, self.focal_detail),
+               "focal_sigma": _fin(self.focal_sigma, 5), "focal_sigma_noise": _fin(self.focal_sigma_noise, 5),
+               "focal_pairs": self.focal_pairs, "focal_final": _fin(self.focal_final, 3),
+               "registered": self.registered}
+        lens = self.lens
+        out.update({"k1_init": None if lens is None else _fin(lens.k1, 5),
+                    "k1_sigma": None if lens is None else _fin(lens.k1_sigma, 5),
+                    "k1_status": "not estimated" if lens is None else lens.status_text})
+        pp = self.principal_point
+        if pp is not None:
+            out.update({"pp_init": [round(v, 3) for v in pp.centre], "pp_sigma": [round(v, 3) for v in pp.sigma_px],
+                        "pp_source": pp.source.value, "pp_status": pp.reason})
+        fin = self.final or {}
+        out.update({"pp_final": None if "pp" not in fin else [round(v, 3) for v in fin["pp"]],
+                    "k1_final": _fin(fin.get("k1"), 5),
+                    "pp_freed": None if self.pp_decision is None else self.pp_decision["free"],
+                    "pp_why": None if self.pp_decision is None else self.pp_decision["why"]})
+        return out
 
 
 @dataclass
@@ -57,6 +79,7 @@ class PairSummary:
     estimate: PairEstimate
     rms_sampson_px: float
     homography_ratio: float
+    distortion: PairDistortion | None = None
 
     @property
     def status(self) -> PairStatus:
@@ -69,7 +92,14 @@ class PairSummary:
                 "sigma1": _fin(e.sigma1, 6), "sigma2": _fin(e.sigma2, 6),
                 "resample_ok_fraction": round(e.ok_fraction, 3),
                 "pp_sensitivity1": _fin(e.pp_sensitivity[0], 6), "pp_sensitivity2": _fin(e.pp_sensitivity[1], 6),
-                "rms_sampson_px": _fin(self.rms_sampson_px, 6), "homography_ratio": _fin(self.homography_ratio, 6)}
+                "rms_sampson_px": _fin(self.rms_sampson_px, 6), "homography_ratio": _fin(self.homography_ratio, 6),
+                **self._distortion_json()}
+
+    def _distortion_json(self) -> dict:
+        d = self.distortion
+        if d is None:
+            return {"kappa1": None, "kappa2": None, "distortion_status": "not estimated"}
+        return {"kappa1": _fin(d.kappa[0], 5), "kappa2": _fin(d.kappa[1], 5), "distortion_status": d.status_text}
 
 
 _SEED_WHY = ("the best score (points x angle^2 x (1 - homography ratio), halved for each unknown focal) "
@@ -84,6 +114,7 @@ class Report:
     images: dict[str, ImageSummary]
     pairs: list[PairSummary]
     camera_sharing: list[SharingDecision]
+    lens_sharing: list[str]
     camera_groups: list[list[str]]
     seed: SeedChoice
     models: dict[str, dict]  # per model: num_reg_images, num_points3D, mean_reprojection_error
@@ -96,6 +127,7 @@ class Report:
     timings_s: dict[str, float] = field(default_factory=dict)  # wall clock per stage
     cpu_s: dict[str, float] = field(default_factory=dict)  # process CPU time (all threads) per stage
     truth_focal: dict[str, float] | None = None  # the demo's true focal lengths
+    selection: Selection | None = None  # the model selection after mapping (None: not run)
 
     @property
     def focal_recovered(self) -> bool:
@@ -108,7 +140,8 @@ class Report:
             "database": self.database, "backup": self.backup, "output": self.output,
             "images": {n: im.to_json() for n, im in self.images.items()},
             "pairs": [p.to_json() for p in self.pairs],
-            "camera_sharing": [d.text for d in self.camera_sharing], "camera_groups": self.camera_groups,
+            "camera_sharing": [d.text for d in self.camera_sharing], "lens_sharing": self.lens_sharing,
+            "camera_groups": self.camera_groups,
             "initial_pair": None if s is None else {
                 "image1": s.name1, "image2": s.name2, "points": len(s.points3D),
                 "median_triangulation_angle_deg": round(s.median_angle_deg, 3),
@@ -120,6 +153,7 @@ class Report:
             "mean_reprojection_error": self.mean_reprojection_error,
             "options": self.options,
         }
+        out["model_selection"] = None if self.selection is None else self.selection.to_json()
         if self.export is not None:
             out["export"] = self.export
         out["timings_s"] = self.timings_s
@@ -146,34 +180,43 @@ def write_json(path: Path, data) -> Path:
     return path
 
 
-def build_report(*, database: Path, backup: Path | None, output: Path, images: dict, calibration: Calibration,
-                 pairs: list, seed: SeedChoice, model_summaries: dict[int, dict], options: dict) -> Report:
-    """The report from the stages' results: `images` the database records by name, `pairs` the
-    `pairs.PairGeometry` list, `model_summaries` `mapping.model_summary` of every model."""
-    final: dict[str, float] = {}
+def build_report(*, database: Path, backup: Path | None, output: Path, images: dict, lens: LensCalibration,
+                 seed: SeedChoice, model_summaries: dict[int, dict], options: dict,
+                 selection: Selection | None = None) -> Report:
+    """The report from the stages' results: `images` the database records by name, `lens` the
+    calibration stage's, `model_summaries` `mapping.model_summary` of every model, `selection` the
+    model selection after mapping."""
+    calibration = lens.calibration
+    pp_verdicts = {c["camera_id"]: c for d in (selection.decisions if selection else [])
+                   if d.what == "principal_points" for c in d.stats["per_camera"]}
+    final: dict[str, dict] = {}
     for i in sorted(model_summaries, key=lambda k: -model_summaries[k]["num_reg_images"]):
         for name, v in model_summaries[i]["images"].items():
-            final.setdefault(name, v["focal"])
+            final.setdefault(name, v)
     per_image = {}
     for name, rec in images.items():
         f = calibration.images[name]
+        fin = final.get(name) or {}
         per_image[name] = ImageSummary(rec.camera_id, rec.width, rec.height, f.focal, f.status, f.detail, f.sigma,
-                                       f.sigma_noise, f.num_pairs, final.get(name), name in final)
-    geometry = {(p.name1, p.name2): p for p in pairs}
+                                       f.sigma_noise, f.num_pairs, fin.get("focal"), bool(fin), lens.lenses.get(name),
+                                       f.principal_point, fin or None, pp_verdicts.get(fin.get("camera_id")))
+    geometry = {(p.name1, p.name2): p for p in lens.geometries}
+    distortion = {(d.name1, d.name2): d for d in lens.pairs}
     pair_summaries = []
     for e in calibration.pairs:
         g = geometry.get((e.name1, e.name2))
         pair_summaries.append(PairSummary(e, g.fit.rms_sampson_px if g else math.nan,
-                                          g.homography_ratio if g else math.nan))
+                                          g.homography_ratio if g else math.nan, distortion.get((e.name1, e.name2))))
     best = max(model_summaries.values(), key=lambda m: m["num_reg_images"], default=None)
     return Report(
         database=str(database), backup=None if backup is None else str(backup), output=str(output),
-        images=per_image, pairs=pair_summaries, camera_sharing=list(calibration.sharing),
+        images=per_image, pairs=pair_summaries, camera_sharing=list(calibration.sharing), lens_sharing=lens.notes,
         camera_groups=[g for g in calibration.groups if len(g) > 1], seed=seed,
         models={str(i): {k: v for k, v in m.items() if k != "images"} for i, m in model_summaries.items()},
         registered_images=0 if best is None else best["num_reg_images"], num_images=len(images),
         points3D=0 if best is None else best["num_points3D"],
-        mean_reprojection_error=None if best is None else best["mean_reprojection_error"], options=options)
+        mean_reprojection_error=None if best is None else best["mean_reprojection_error"], options=options,
+        selection=selection)
 
 
 def _fmt(v, spec="{:.1f}"):

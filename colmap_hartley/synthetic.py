@@ -194,3 +194,93 @@ def paper_scene(rng: np.random.Generator, *, noise_px: float = 0.0, n_points: in
         K1=K, K2=K.copy(), R=R2, t=t_unit, points3D=X_unit, x1=x1, x2=x2,
         F=fundamental_from_pose(K, K, R2, t_unit), size1=size, size2=size,
     )
+
+
+def through_lens(x: np.ndarray, K: np.ndarray, k1: float) -> np.ndarray:
+    """Pinhole pixels x [N, 2] of a camera K seen through COLMAP's SIMPLE_RADIAL lens k1 (focal-
+    normalised, centred on the principal point)."""
+    f, c = K[0, 0], K[:2, 2]
+    y = (np.asarray(x, float) - c) / f
+    return c + f * y * (1.0 + k1 * np.einsum("ni,ni->n", y, y))[:, None]
+
+
+@dataclass(frozen=True)
+class LensPair:
+    """A two-view scene seen through one SIMPLE_RADIAL lens per image, noise and outliers added."""
+
+    scene: TwoViewScene  # the pinhole geometry (its x1, x2 are noise-free)
+    x1: np.ndarray  # [N, 2] observed pixels (inside both images)
+    x2: np.ndarray
+    k1: tuple[float, float]
+    outlier: np.ndarray  # [N] bool
+
+
+def random_lens_pair(rng: np.random.Generator, *, k1: tuple[float, float], noise_px: float = 0.5,
+                     outlier_ratio: float = 0.1, n_points: int = 400, focal_range=(0.7, 1.5),
+                     kind: Kind = "general") -> LensPair:
+    """`random_two_view` (principal points at the centres) through the lenses `k1`; a fraction of the
+    matches replaced by uniform outliers; points that leave an image dropped."""
+    sc = random_two_view(rng, kind=kind, n_points=n_points, focal_range=focal_range, pp_offset=0.0)
+    x1 = through_lens(sc.x1, sc.K1, k1[0]) + rng.normal(0, noise_px, sc.x1.shape)
+    x2 = through_lens(sc.x2, sc.K2, k1[1]) + rng.normal(0, noise_px, sc.x2.shape)
+    out = rng.random(len(x1)) < outlier_ratio
+    x1[out] = rng.uniform([0, 0], sc.size1, (int(out.sum()), 2))
+    x2[out] = rng.uniform([0, 0], sc.size2, (int(out.sum()), 2))
+    inside = ((x1 >= 0) & (x1 <= sc.size1)).all(1) & ((x2 >= 0) & (x2 <= sc.size2)).all(1)
+    return LensPair(sc, x1[inside], x2[inside], tuple(k1), out[inside])
+
+
+@dataclass(frozen=True)
+class ViewCamera:
+    """One camera of a multi-view scene: size, intrinsics, cam_from_world (R, t)."""
+
+    name: str
+    size: tuple[int, int]
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+
+
+@dataclass(frozen=True)
+class MultiViewScene:
+    cameras: list[ViewCamera]
+    points3D: np.ndarray  # [N, 3] world
+    x: dict[str, np.ndarray]  # per camera name: [N, 2] pixels of every point (noise added)
+    visible: dict[str, np.ndarray]  # per camera name: [N] bool, in front and inside the image
+
+    def fundamental(self, a: ViewCamera, b: ViewCamera) -> np.ndarray:
+        """The exact F of image a -> image b (x_b^T F x_a = 0)."""
+        R = b.R @ a.R.T
+        return fundamental_from_pose(a.K, b.K, R, b.t - R @ a.t)
+
+
+def random_multi_view(rng: np.random.Generator, *, n_images: int = 8, size: tuple[int, int] = (1536, 1024),
+                      focal_range: tuple[float, float] = (0.9, 1.5), crop: tuple[float, float] | None = None,
+                      noise_px: float = 0.0, n_points: int = 3000) -> MultiViewScene:
+    """Cameras spread over a wide cap around a box of points, each looking at its own point of it
+    (optical axes skew: focal lengths identifiable), focal lengths log-uniform in `focal_range` x
+    the width. With `crop` = (lo, hi), each image is then cut to its own window of lo..hi of each
+    side at a random position and kept at that size, as edited photos are: the focal stays, the
+    principal point moves off the centre of the new image."""
+    w, h = size
+    X = rng.uniform([-2.0, -1.5, -1.5], [2.0, 1.5, 1.5], (n_points, 3))
+    cameras, x, visible = [], {}, {}
+    for i in range(n_images):
+        az, el, dist = rng.uniform(-1.2, 1.2), rng.uniform(-0.2, 0.7), rng.uniform(6.0, 9.0)
+        C = dist * np.array([np.sin(az) * np.cos(el), -np.sin(el), -np.cos(az) * np.cos(el)])
+        R = look_at(C, rng.uniform(-1.2, 1.2, 3), roll=rng.uniform(-0.4, 0.4))
+        f = w * float(np.exp(rng.uniform(np.log(focal_range[0]), np.log(focal_range[1]))))
+        pp, wi, hi = np.array([w / 2.0, h / 2.0]), w, h
+        if crop is not None:
+            wi, hi = int(w * rng.uniform(*crop)), int(h * rng.uniform(*crop))
+            x0, y0 = rng.integers(0, w - wi + 1), rng.integers(0, h - hi + 1)
+            pp = pp - np.array([x0, y0])
+        K = intrinsics(f, pp)
+        t = -R @ C
+        Xc = X @ R.T + t
+        name = f"{i:04d}.jpg"
+        xi = project(K, Xc) + rng.normal(0.0, noise_px, (n_points, 2))
+        cameras.append(ViewCamera(name, (wi, hi), K, R, t))
+        x[name] = xi
+        visible[name] = (Xc[:, 2] > 0.1) & (xi >= 0).all(1) & (xi <= (wi, hi)).all(1)
+    return MultiViewScene(cameras, X, x, visible)

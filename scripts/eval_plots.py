@@ -83,9 +83,52 @@ def pose_cdf_plot(setname: str, kind: str, kres: dict, labels: dict, path: Path,
     return True
 
 
+def sigma_plot(results: dict, path: Path, method: str = "hartley_inc") -> bool:
+    """Reported focal sigma against the actual error before mapping, every image of every set with a
+    focal_init ("ok" filled, others open); the line err = 2 sigma."""
+    pts = []
+    for setname, sres in results["sets"].items():
+        for run in sres["kinds"].get("whole", {}).get("runs", {}).get(method, []):
+            for v in run["images"].values():
+                if v.get("focal_sigma") and v["focal_before_err_pct"] is not None and v["focal_gt"]:
+                    pts.append((setname, v["focal_sigma"], abs(np.log1p(v["focal_before_err_pct"] / 100)),
+                                v.get("focal_ok", False)))
+    if not pts:
+        return False
+    fig, ax = plt.subplots(figsize=(6.8, 5.6))
+    sets = sorted({p[0] for p in pts})
+    cmap = plt.get_cmap("tab20")
+    for k, name in enumerate(sets):
+        for ok in (True, False):
+            sel = [p for p in pts if p[0] == name and p[3] == ok]
+            if sel:
+                ax.scatter([100 * p[1] for p in sel], [100 * max(p[2], 1e-4) for p in sel], s=22,
+                           facecolors=cmap(k) if ok else "none", edgecolors=cmap(k),
+                           label=name if ok or not any(p[3] for p in pts if p[0] == name) else None)
+    lim = np.array([0.1, 1e5])
+    ax.plot(lim, 2 * lim, "k--", lw=0.8, label="error = 2 sigma")
+    ax.axvline(10, color="0.6", lw=0.6)
+    ax.axhline(10, color="0.6", lw=0.6)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlim(0.1, max(1000, 2 * max(100 * p[1] for p in pts)))
+    ax.set_ylim(0.01, 200)
+    ax.set_xlabel("reported focal_sigma [%]  (filled: status ok; open: weak / shared)")
+    ax.set_ylabel("actual |log(focal_init / f_true)| [%]")
+    ax.set_title("Does the sigma mean what it says? (below the dashed line: within 2 sigma)", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=6, loc="upper left", ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def make_plots(results: dict, out: Path) -> list[str]:
     paths = []
     labels = results["labels"]
+    if sigma_plot(results, out / "sigma_coverage.png"):
+        paths.append(str(out / "sigma_coverage.png"))
     for setname, sres in results["sets"].items():
         p = out / f"focal_{setname}.png"
         if focal_plot(setname, sres, labels, p):

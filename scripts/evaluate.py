@@ -56,6 +56,7 @@ import eval_metrics as M  # noqa: E402
 import pycolmap  # noqa: E402
 
 from colmap_hartley import database, features, mapping, matching, pipeline  # noqa: E402
+from colmap_hartley.calibration import FocalStatus  # noqa: E402
 from colmap_hartley.options import load_options  # noqa: E402
 from colmap_hartley.statuses import describe  # noqa: E402
 
@@ -266,7 +267,7 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
         link.symlink_to((s.image_dir / n).resolve())
     sizes = {n: (r.width, r.height) for n, r in database.read_images(db).items()}
     res: dict = {"method": method, "ok": True, "error": None, "timings_s": {}, "focal_before": {},
-                 "focal_status": {}, "notes": [], "models": {}}
+                 "focal_status": {}, "focal_sigma": {}, "focal_ok": {}, "notes": [], "models": {}}
     pycolmap.set_random_seed(SEED)
     t0 = time.perf_counter()
     try:
@@ -283,6 +284,8 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
                 f0 = v.focal_init
                 res["focal_before"][n] = f0 if f0 is not None else pipeline.default_focal(*sizes[n])
                 res["focal_status"][n] = describe(v.focal_status, v.focal_detail)
+                res["focal_ok"][n] = v.focal_status is FocalStatus.OK
+                res["focal_sigma"][n] = v.focal_sigma if v.focal_init is not None else None
             seed = report.seed.seed  # None when the pipeline let COLMAP pick its own seed
             res["initial_pair"] = None if seed is None else [seed.name1, seed.name2]
             res["camera_groups"] = report.camera_groups
@@ -354,7 +357,8 @@ def evaluate_run(res: dict, s: ImageSet, names: list[str]) -> dict:
         f0, f1, fg = res["focal_before"].get(n), est_focal.get(n), s.focal.get(n)
         per_image[n] = {"registered": n in est_pose, "focal_gt": fg, "focal_before": f0, "focal_after": f1,
                         "focal_before_err_pct": _pct(f0, fg), "focal_after_err_pct": _pct(f1, fg),
-                        "focal_status": res["focal_status"].get(n),
+                        "focal_status": res["focal_status"].get(n), "focal_ok": res["focal_ok"].get(n, False),
+                        "focal_sigma": res["focal_sigma"].get(n),
                         "focal_after_over_max_side": None if f1 is None or not w else f1 / max(w, h)}
     # COLMAP gives a point behind a camera the error sqrt(DBL_MAX) ~ 1.3e154: count such points
     # apart instead of letting one of them make the mean meaningless.
@@ -414,6 +418,11 @@ def aggregate(runs: list[dict], s: ImageSet) -> dict:
         "time_s": M.stats([r["timings_s"].get("total") for r in runs]),
         "time_total_s": float(sum(r["timings_s"].get("total", 0.0) for r in runs)),
     }
+    # What "ok" claims: its focal within 2 sigma of the truth (nine times in ten), never 10 % off.
+    ok = [v for v in imgs if v["focal_ok"] and v["focal_before_err_pct"] is not None and v["focal_sigma"]]
+    errs = [abs(math.log1p(v["focal_before_err_pct"] / 100)) for v in ok]
+    agg["ok"] = {"count": len(ok), "within_2_sigma": sum(e <= 2 * v["focal_sigma"] for e, v in zip(errs, ok)),
+                 "max_err_pct": max((abs(v["focal_before_err_pct"]) for v in ok), default=None)}
     if s.has_pose:
         errs = [p["error_deg"] for r in runs for p in r.get("pairs", [])]
         agg["num_pose_pairs"] = len(errs)
@@ -473,6 +482,21 @@ def _mm(st: dict, fmt="{:.1f}") -> str:
     return f"{fmt.format(st['median'])} / {fmt.format(st['max'])}"
 
 
+def _vs_colmap(a: dict, colmap: dict | None) -> str:
+    """Median final focal error minus COLMAP's (points; negative: better), and registered images."""
+    if colmap is None or a is colmap or not a["focal_after_abs_err_pct"] or not colmap["focal_after_abs_err_pct"]:
+        return "–"
+    d = a["focal_after_abs_err_pct"]["median"] - colmap["focal_after_abs_err_pct"]["median"]
+    return f"{d:+.2f}; reg {a['registered'] - colmap['registered']:+d}"
+
+
+def _ok_cell(a: dict) -> str:
+    ok = a.get("ok") or {}
+    if not ok.get("count"):
+        return "0"
+    return f"{ok['count']}, {ok['within_2_sigma']}/{ok['count']}, {_f(ok['max_err_pct'], '{:.1f}')}"
+
+
 def markdown_set(setname: str, sres: dict) -> str:
     lines = [f"## {setname}", ""]
     sh = sres["shared"]
@@ -488,7 +512,8 @@ def markdown_set(setname: str, sres: dict) -> str:
         lines.append("")
         cols = ["method", "registered"]
         if sres["has_focal"]:
-            cols += ["focal err before, med / max %", "after, med / max %"]
+            cols += ["focal err before, med / max %", "after, med / max %", "after vs COLMAP, points",
+                     "'ok': n, within 2 sigma, max err %"]
         else:
             cols += ["f / max side, med / max", "f spread in run (max/min)"]
             if kind == "whole" and "consensus" in kres:
@@ -511,7 +536,8 @@ def markdown_set(setname: str, sres: dict) -> str:
                 reg += f" [{len(a['failed_runs'])} failed]"
             row = [LABELS[m], reg]
             if sres["has_focal"]:
-                row += [_mm(a["focal_before_abs_err_pct"]), _mm(a["focal_after_abs_err_pct"])]
+                row += [_mm(a["focal_before_abs_err_pct"]), _mm(a["focal_after_abs_err_pct"]),
+                        _vs_colmap(a, aggs.get("colmap_default")), _ok_cell(a)]
             else:
                 row += [_mm(a["focal_over_max_side"], "{:.3f}"), _mm(a["focal_max_over_min_within_run"], "{:.2f}")]
                 if kind == "whole" and "consensus" in kres:

@@ -343,3 +343,26 @@ def test_pycolmap_transaction_commits_on_exception(syn_db: Path) -> None:
                 raise RuntimeError("boom")
     changed = {r.camera_id: r for r in dbm.read_images(syn_db).values()}[cam.camera_id]
     assert dbm.focal_length(changed) == 4321.0
+
+
+def test_split_camera_undoes_share_camera(tmp_path: Path) -> None:
+    path = tmp_path / "s.db"
+    _synthetic_db(path)
+    before = dbm.read_images(path)
+    names = sorted(before)
+    target = dbm.share_camera(path, names)
+    ids = dbm.split_camera(path, names)
+    assert ids[names[0]] == target and len(set(ids.values())) == len(names)
+    after = dbm.read_images(path)
+    for n in names:
+        assert after[n].camera_id == ids[n]
+        assert (after[n].model, after[n].width, after[n].height, after[n].params) == \
+            (after[names[0]].model, after[names[0]].width, after[names[0]].height, after[names[0]].params)
+    with pycolmap.Database.open(str(path)) as db:  # pycolmap reads a consistent database: one rig per camera
+        assert db.num_cameras() == len(names) == db.num_rigs()
+        for im in db.read_all_images():
+            frame = db.read_frame(im.frame_id)
+            assert db.read_rig(frame.rig_id).ref_sensor_id.id == im.camera_id
+    assert _integrity(path) == "ok"
+    with pytest.raises(DatabaseError, match="do not share"):
+        dbm.split_camera(path, names)

@@ -1,0 +1,197 @@
+"""The lens stage: radial distortion per image before Hartley's focal lengths, then the calibration.
+
+Pure numpy and OpenCV on the database snapshot (no pycolmap). Without distortion, a pinhole F of
+barrel-distorted images gives focal lengths tens of percent off with a tight-looking sigma; so:
+
+1. every verified pair: its two kappas (one lens per image) and their covariance (`radial.estimate_pair`,
+   started from the pair's robust F of the observed pixels);
+2. one kappa per image (`radial.pool`), 0 where no pair identifies it;
+3. the matches undistorted with those kappas, every pair's robust F again (`pairs`), and per pair the
+   sensitivity of its focal lengths to the two kappas (`radial.focal_kappa_jacobian`): a pair whose
+   focal the lens uncertainty alone moves by more than `max_pair_sigma` is "distortion and focal not
+   separable" and gives no focal; for the others the kappas' joint covariance becomes a nuisance of
+   the calibration's fit (it widens the focal sigma);
+4. `calibration.calibrate`; where it finds camera groups, their images share one kappa unless their
+   kappas disagree, and steps 3-4 run again with it;
+5. COLMAP's SIMPLE_RADIAL k1 per image, k1 = kappa (f / s)^2 at the focal found (at COLMAP's own start
+   where none is), with its sigma.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from colmap_hartley import calibration, pairs, radial
+from colmap_hartley.radial import DistortionOptions, DistortionStatus
+from colmap_hartley.statuses import describe
+
+if TYPE_CHECKING:
+    from colmap_hartley.database import Snapshot
+    from colmap_hartley.fundamental import FundamentalOptions
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["ImageLens", "LensCalibration", "calibrate"]
+
+#: Camera models whose parameters hold the radial term k1 right after f, cx, cy.
+RADIAL_MODELS = ("SIMPLE_RADIAL", "RADIAL")
+
+
+@dataclass
+class ImageLens:
+    name: str
+    kappa: float  # relative radial displacement at the image corner (0 when unidentified)
+    kappa_sigma: float
+    status: DistortionStatus
+    detail: str
+    k1: float  # COLMAP's SIMPLE_RADIAL k1 at the focal found (or at COLMAP's default start)
+    k1_sigma: float
+    num_pairs: int  # usable pairs behind kappa
+
+    @property
+    def status_text(self) -> str:
+        return describe(self.status, self.detail)
+
+
+@dataclass
+class LensCalibration:
+    """The calibration on undistorted matches, and the lens behind it."""
+
+    calibration: calibration.Calibration
+    geometries: list[pairs.PairGeometry]  # the pairs' F and inliers, undistorted (pinhole) pixels
+    lenses: dict[str, ImageLens]  # empty when no distortion was estimated
+    pairs: list[radial.PairDistortion] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # lens sharing, for the report
+
+
+def default_focal(width: int, height: int) -> float:
+    """COLMAP's starting focal length for a camera without EXIF."""
+    return 1.2 * max(width, height)
+
+
+def _size(snap: Snapshot, name: str) -> tuple[int, int]:
+    im = snap.images[name]
+    return im.width, im.height
+
+
+def _kappa_nuisance(snap: Snapshot, geometries: list[pairs.PairGeometry], kappa: dict[str, float],
+                    pooled: radial.PooledDistortion, options: DistortionOptions,
+                    max_pair_sigma: float) -> tuple[calibration.Nuisance, dict[tuple[str, str], str]]:
+    """The kappas as a nuisance of the focal fit, and the pairs whose focal they leave undetermined."""
+    jac, not_separable = {}, {}
+    for g in geometries:
+        # The inliers are undistorted pixels; the sensitivity is measured from the observed ones.
+        s1, s2 = _size(snap, g.name1), _size(snap, g.name2)
+        x1 = radial.distort_pixels(g.x1, s1, kappa.get(g.name1, 0.0))
+        x2 = radial.distort_pixels(g.x2, s2, kappa.get(g.name2, 0.0))
+        J = radial.focal_kappa_jacobian(x1, x2, s1, s2, kappa.get(g.name1, 0.0), kappa.get(g.name2, 0.0),
+                                        options.jacobian_step)
+        keys = [pooled.images[g.name1].group, pooled.images[g.name2].group]
+        jac[(g.name1, g.name2)] = (J, keys)
+        if np.all(np.isfinite(J)):
+            spread = np.sqrt(np.maximum(np.diag(J @ pooled.covariance_of([g.name1, g.name2]) @ J.T), 0.0))
+            if spread.max() > max_pair_sigma:
+                not_separable[(g.name1, g.name2)] = (f"the lens's uncertainty alone moves the focal by "
+                                                     f"{spread.max():.0%}")
+    return calibration.Nuisance(jac, pooled.cov, pooled.index), not_separable
+
+
+def _lens_groups(pd: list[radial.PairDistortion], names: list[str], options: DistortionOptions,
+                 camera_groups: list[list[str]], separate: radial.PooledDistortion) -> tuple[dict, list[str]]:
+    """One kappa per camera group where the kappas allow it: the images of a group share one lens
+    unless the shared kappa raises the pooling's robust chi-square by more than
+    `share_lens_max_chi2` per merged image (in units of the separate fit's chi-square per degree
+    of freedom: the pairs' own covariances are optimistic on real images)."""
+    lens_group = {n: i for i, n in enumerate(names)}
+    notes = []
+    scale = max(1.0, separate.chi2 / max(separate.dof, 1))
+    for members in camera_groups:
+        if len(members) < 2:
+            continue
+        trial = {**lens_group, **{n: len(names) + len(notes) for n in members}}
+        joint = radial.pool(pd, names, options, group_of=trial)
+        per_merge = (joint.chi2 - separate.chi2) / scale / (len(members) - 1)
+        spread = float(np.std([separate.images[n].kappa for n in members]))
+        if per_merge <= options.share_lens_max_chi2:
+            lens_group = trial
+            notes.append(f"{len(members)} images of one camera: one lens (kappa spread {spread:.4f}, chi-square "
+                         f"increase per merged image {per_merge:.2g})")
+        else:
+            notes.append(f"{len(members)} images of one camera by their focal lengths, but their lenses differ "
+                         f"(kappa spread {spread:.4f}, chi-square increase per merged image {per_merge:.2g}): "
+                         "one kappa per image")
+    return lens_group, notes
+
+
+def _inputs(geometries: list[pairs.PairGeometry], not_separable: dict) -> list[calibration.PairInput]:
+    return [calibration.PairInput(g.name1, g.name2, g.F, g.x1, g.x2, g.homography_ratio,
+                                  not_separable.get((g.name1, g.name2), "")) for g in geometries]
+
+
+def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dict[str, calibration.ImageInput],
+              options: calibration.CalibrationOptions, fundamental_options: FundamentalOptions,
+              distortion: DistortionOptions, *, seed: int, progress: bool = False) -> LensCalibration:
+    """Distortion per image, then the focal calibration of the undistorted pairs (module docstring).
+    `observed` are the pairs' robust F of the observed pixels. Without distortion (disabled, or
+    camera models without a radial term) it is the calibration of `observed`."""
+    names = sorted(images_in)
+    radial_models = all(snap.images[n].model in RADIAL_MODELS for n in names)
+    if not (distortion.enabled and radial_models):
+        calib = calibration.calibrate(_inputs(observed, {}), images_in, options, seed=seed)
+        return LensCalibration(calib, observed, {})
+    o = distortion
+    if len(names) <= o.few_images and o.block_bootstrap == 0:
+        o = dataclasses.replace(o, block_bootstrap=o.few_images_bootstrap)
+    by_pair = {(p.name1, p.name2): p for p in snap.pairs}
+    pd = []
+    for g in observed:
+        if g.homography_ratio > options.max_homography_ratio:
+            # A plane or a pure rotation determines no F, so no lens either (a kappa would only bend
+            # the matches away from their homography).
+            pd.append(radial.PairDistortion(g.name1, g.name2, DistortionStatus.UNIDENTIFIED, np.full(2, np.nan),
+                                            np.full((2, 2), np.nan), None, len(g.x1),
+                                            detail=f"planar scene or pure rotation ({g.homography_ratio:.0%} of the "
+                                                   "inliers fit one homography)"))
+            continue
+        x1, x2 = pairs.verified_matches(snap, by_pair[(g.name1, g.name2)])
+        pd.append(radial.estimate_pair(x1, x2, _size(snap, g.name1), _size(snap, g.name2), o, g.name1, g.name2,
+                                       F_init=g.F, seed=seed))
+
+    def run(pooled: radial.PooledDistortion):
+        kappa = {n: v.kappa for n, v in pooled.images.items()}
+        geometries = pairs.estimate_pairs(snap, fundamental_options, seed=seed, kappa=kappa, progress=progress)
+        nuisance, not_separable = _kappa_nuisance(snap, geometries, kappa, pooled, o, options.max_pair_sigma)
+        calib = calibration.calibrate(_inputs(geometries, not_separable), images_in, options, seed=seed,
+                                      nuisances=[nuisance])
+        return geometries, calib
+
+    pooled = radial.pool(pd, names, o)
+    geometries, calib = run(pooled)
+    notes = []
+    if any(len(g) > 1 for g in calib.groups):
+        lens_group, notes = _lens_groups(pd, names, o, calib.groups, pooled)
+        if len(set(lens_group.values())) < len(names):
+            pooled = radial.pool(pd, names, o, group_of=lens_group)
+            geometries, calib = run(pooled)
+    return LensCalibration(calib, geometries, _lenses(pooled, calib, images_in), pd, notes)
+
+
+def _lenses(pooled: radial.PooledDistortion, calib: calibration.Calibration,
+            images_in: dict[str, calibration.ImageInput]) -> dict[str, ImageLens]:
+    """COLMAP's k1 of every image, at its focal (COLMAP's default start, +-50 %, where none is known)."""
+    out = {}
+    for n, im in images_in.items():
+        v = pooled.images[n]
+        f = calib.images[n].focal
+        f_sigma = calib.images[n].sigma if f is not None else 0.5
+        f = f if f is not None else default_focal(im.width, im.height)
+        size = (im.width, im.height)
+        k1 = radial.kappa_to_k1(v.kappa, f, size)
+        k1_sigma = float(np.hypot(v.sigma * radial.kappa_to_k1(1.0, f, size), 2.0 * abs(k1) * f_sigma))
+        out[n] = ImageLens(n, v.kappa, v.sigma, v.status, v.detail, k1, k1_sigma, v.num_pairs)
+    return out

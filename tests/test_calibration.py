@@ -1,0 +1,160 @@
+"""The calibration module on its own (pair pooling, sharing decisions, nuisances) and the initial-pair choice."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from colmap_hartley import calibration, geometry, initial_pair, pairs, synthetic
+from colmap_hartley.calibration import CalibrationOptions, PairEstimate, PairStatus, SharingVerdict
+from colmap_hartley.fundamental import FitStats
+
+
+def _estimate(n1, n2, f1, f2, sigma=0.01, rho=0.5, status=PairStatus.OK, pp_jacobian=None):
+    return PairEstimate(n1, n2, 200, f1, f2, status, 0.1, sigma, sigma, 1.0, rho, pp_jacobian)
+
+
+def _images(names, size=(1536, 1024)):
+    return {n: calibration.ImageInput(name=n, width=size[0], height=size[1], pp=(size[0] / 2, size[1] / 2))
+            for n in names}
+
+
+def _noisy_pairs(focals: dict[str, float], sigma: float, rng, bias: dict[str, float] | None = None):
+    """Every pair measures both focal lengths with relative noise `sigma` (and a per-image bias)."""
+    names = sorted(focals)
+    bias = bias or {}
+    out = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            la = np.log(focals[a]) + bias.get(a, 0.0) + rng.normal(0, sigma)
+            lb = np.log(focals[b]) + bias.get(b, 0.0) + rng.normal(0, sigma)
+            out.append(_estimate(a, b, float(np.exp(la)), float(np.exp(lb)), sigma=sigma, rho=0.0))
+    return out
+
+
+def test_fit_focals_is_the_weighted_mean_and_ignores_a_wrong_pair():
+    est = [_estimate("a", "b", 1000.0, 1500.0), _estimate("a", "c", 1010.0, 2000.0),
+           _estimate("b", "c", 1490.0, 2020.0), _estimate("a", "b", 1300.0, 1100.0)]  # the last one wrong
+    fit = calibration.fit_focals(est, {"a": 0, "b": 1, "c": 2}, {})
+    assert fit.focal[0] == pytest.approx(1005, rel=0.01)
+    assert fit.focal[1] == pytest.approx(1495, rel=0.01)
+    assert fit.focal[2] == pytest.approx(2010, rel=0.01)
+    assert fit.weights[-1] < 0.01 < fit.weights[0]  # Cauchy IRLS: the wrong pair has no say
+    # a fixed group (a user's prior) is a constant
+    fixed = calibration.fit_focals(est, {"a": 0, "b": 1, "c": 2}, {0: 1000.0})
+    assert 0 not in fixed.focal and fixed.focal[1] == pytest.approx(1495, rel=0.01)
+
+
+def test_a_nuisance_widens_sigma_by_its_propagated_variance():
+    J = np.array([[0.02, 0.0, 0.0, 0.0], [0.0, 0.0, 0.01, 0.0]])  # d log f / d pp, per pixel
+    est = [_estimate("a", "b", 1000.0, 1500.0, pp_jacobian=J)]
+    group_of = {"a": 0, "b": 1}
+    plain = calibration.fit_focals(est, group_of, {})
+    pp = calibration.principal_point_nuisance(est, group_of, {"a": (10.0, 10.0), "b": (10.0, 10.0)})
+    wide = calibration.fit_focals(est, group_of, {}, [pp])
+    assert wide.focal == plain.focal
+    # one pair: log f_a moves 1:1 with the pair's measurement, so its variance gains (0.02 * 10)^2
+    assert wide.sigma[0] ** 2 == pytest.approx(plain.sigma[0] ** 2 + 0.2 ** 2, rel=1e-9)
+    assert wide.sigma[1] ** 2 == pytest.approx(plain.sigma[1] ** 2 + 0.1 ** 2, rel=1e-9)
+    assert wide.sigma_noise == plain.sigma_noise
+
+
+def test_one_camera_is_shared():
+    rng = np.random.default_rng(0)
+    names = [f"{i:02d}.jpg" for i in range(8)]
+    est = _noisy_pairs({n: 1400.0 for n in names}, 0.005, rng)
+    groups, notes = calibration.group_cameras(est, _images(names), CalibrationOptions())
+    assert sorted(map(len, groups)) == [8] and notes[0].verdict is SharingVerdict.SHARED
+
+
+def test_look_alike_cameras_are_not_merged():
+    """Ten photos of one size at their own zoom (1500-2490 px) with wide, principal-point-like errors: the
+    chi-square of a merge has no power there (the case that merged them before); their spread is no
+    positive evidence."""
+    rng = np.random.default_rng(1)
+    names = [f"{i:02d}.jpg" for i in range(10)]
+    focals = dict(zip(names, np.linspace(1500, 2490, 10)))
+    est = _noisy_pairs(focals, 0.10, rng)
+    groups, notes = calibration.group_cameras(est, _images(names), CalibrationOptions())
+    assert all(len(g) == 1 for g in groups), notes[0].text
+    assert notes[0].verdict is SharingVerdict.SEPARATE
+
+
+def test_two_images_share_only_when_tight():
+    rng = np.random.default_rng(2)
+    est = _noisy_pairs({"a": 1400.0, "b": 1400.0}, 0.005, rng)
+    assert len(calibration.group_cameras(est, _images(["a", "b"]), CalibrationOptions())[0]) == 1
+    loose = [_estimate("a", "b", 1400.0, 1410.0, sigma=0.08)]
+    assert len(calibration.group_cameras(loose, _images(["a", "b"]), CalibrationOptions())[0]) == 2
+
+
+def test_share_never_and_always():
+    rng = np.random.default_rng(3)
+    names = ["a", "b", "c"]
+    est = _noisy_pairs({n: 1400.0 for n in names}, 0.005, rng)
+    assert len(calibration.group_cameras(est, _images(names), CalibrationOptions(share="never"))[0]) == 3
+    far = _noisy_pairs({"a": 1000.0, "b": 2000.0, "c": 3000.0}, 0.005, rng)
+    assert len(calibration.group_cameras(far, _images(names), CalibrationOptions(share="always"))[0]) == 1
+
+
+def test_calibrate_statuses_end_to_end_on_exact_pairs():
+    """calibrate on a synthetic multi-view scene: every focal recovered, statuses honest, no NaN."""
+    scene = synthetic.random_multi_view(np.random.default_rng(4), noise_px=0.3, n_points=1500)
+    cams = scene.cameras
+    pairs = []
+    for i, a in enumerate(cams):
+        for b in cams[i + 1:]:
+            both = scene.visible[a.name] & scene.visible[b.name]
+            if both.sum() >= 50:
+                pairs.append(calibration.PairInput(a.name, b.name, scene.fundamental(a, b), scene.x[a.name][both],
+                                                   scene.x[b.name][both]))
+    images = {c.name: calibration.ImageInput(name=c.name, width=c.size[0], height=c.size[1], pp=tuple(c.K[:2, 2]))
+              for c in cams}
+    calib = calibration.calibrate(pairs, images, CalibrationOptions(), seed=0)
+    for c in cams:
+        f = calib.images[c.name]
+        assert f.focal is not None and np.isfinite(f.sigma) and f.sigma > 0
+        if f.status is calibration.FocalStatus.OK:
+            assert abs(np.log(f.focal / c.K[0, 0])) < max(2 * f.sigma, 0.01), (c.name, f)
+
+
+# ------------------------------------------------------------------------------------- the seed
+
+
+def _geometry(name1, name2, sc, ratio=0.1):
+    idx = np.arange(len(sc.x1))
+    return pairs.PairGeometry(name1, name2, sc.F, sc.x1, sc.x2, idx, idx, FitStats(len(idx)), ratio)
+
+
+def test_seed_choice_prefers_known_focal_lengths_and_rejects_planar_pairs():
+    rng = np.random.default_rng(5)
+    a, b = synthetic.random_two_view(rng, n_points=400, noise_px=0.3), synthetic.random_two_view(rng, n_points=300,
+                                                                                                  noise_px=0.3)
+    geoms = [_geometry("a1", "a2", a), _geometry("b1", "b2", b), _geometry("c1", "c2", a, ratio=0.97)]
+    focal = {"a1": a.f1, "a2": a.f2, "b1": b.f1, "b2": b.f2, "c1": a.f1, "c2": a.f2}
+    pp = {"a1": a.pp1, "a2": a.pp2, "b1": b.pp1, "b2": b.pp2, "c1": a.pp1, "c2": a.pp2}
+    choose = lambda focal_of: initial_pair.choose_seed(  # noqa: E731
+        geoms, focal_of=focal_of, pp_of=pp.get, default_focal_of=lambda n: 1.2 * 1536, num_images=6,
+        options=initial_pair.InitialPairOptions(), max_error=1.0)
+    best = choose(focal.get)
+    verdicts = {(c.name1, c.name2): c.verdict for c in best.candidates}
+    assert verdicts[("c1", "c2")] is initial_pair.Verdict.PLANAR
+    assert best.seed is not None and best.seed.verdict is initial_pair.Verdict.OK
+    # its pose is the true one: the seed is built from E = K2^T F K1 with the known focal lengths
+    sc = a if best.seed.name1 == "a1" else b
+    assert np.degrees(np.arccos(np.clip((np.trace(best.seed.R.T @ sc.R) - 1) / 2, -1, 1))) < 1.0
+    # an unknown focal halves a pair's score: with a's unknown, b wins whatever its points
+    no_a = choose(lambda n: None if n.startswith("a") else focal[n])
+    assert no_a.seed.name1 == "b1"
+    scores = {(c.name1, c.name2): c.score for c in no_a.candidates}
+    assert scores[("a1", "a2")] < {(c.name1, c.name2): c.score for c in best.candidates}[("a1", "a2")]
+
+
+def test_evaluate_pair_reports_too_small_an_angle():
+    sc = synthetic.random_two_view(np.random.default_rng(6), n_points=200)
+    K1, K2 = geometry.intrinsics(sc.f1, sc.pp1), geometry.intrinsics(sc.f2, sc.pp2)
+    idx = np.arange(len(sc.x1))
+    cand = initial_pair.evaluate_pair("a", "b", sc.F, sc.x1, sc.x2, idx, idx, K1, K2, min_inliers=10,
+                                      min_angle_deg=90.0, max_homography_ratio=0.9, max_error=1.0, h_ratio=0.0)
+    assert cand.verdict is initial_pair.Verdict.SMALL_ANGLE and cand.score == 0.0
+    assert "< 90.0 deg" in cand.verdict_text

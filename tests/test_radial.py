@@ -1,0 +1,228 @@
+"""Radial distortion before the focal lengths: the lens model, the per-pair estimate, the pooling, and the
+lens stage end to end on a synthetic multi-view scene with exact truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from colmap_hartley import calibration, fundamental, geometry, hartley, lens, radial, synthetic
+from colmap_hartley.radial import DistortionStatus
+
+# ------------------------------------------------------------------------------------- the model
+
+
+@pytest.mark.parametrize("kappa", [-0.14, -0.07, -0.01, 0.0, 0.03, 0.14])
+def test_undistort_inverts_distort(kappa):
+    rng = np.random.default_rng(0)
+    y = rng.uniform(-0.8, 0.8, (500, 2))
+    y = y[np.hypot(*y.T) < 1.0]
+    np.testing.assert_allclose(radial.undistort(radial.distort(y, kappa), kappa), y, atol=1e-12)
+
+
+def test_undistort_beyond_fold_is_nan_not_garbage():
+    # kappa = -0.2: the branch ends at r* = 1/sqrt(0.6), rd* = 2/3 r* = 0.861
+    u = radial.undistort(np.array([[0.5, 0.0], [0.86, 0.0], [0.87, 0.0], [0.0, 0.0]]), -0.2)
+    assert np.all(np.isfinite(u[[0, 1, 3]])) and np.all(np.isnan(u[2]))
+    np.testing.assert_allclose(u[3], 0.0)
+
+
+def test_kappa_is_colmaps_simple_radial_k1():
+    """Distorting in half-diagonal units with kappa = k1 (s/f)^2 is COLMAP's SIMPLE_RADIAL at f."""
+    size, f, k1 = (1536, 1024), 1380.0, -0.2
+    K = geometry.intrinsics(f, (size[0] / 2, size[1] / 2))
+    x = np.random.default_rng(1).uniform([0, 0], size, (100, 2))
+    np.testing.assert_allclose(radial.distort_pixels(x, size, radial.k1_to_kappa(k1, f, size)),
+                               synthetic.through_lens(x, K, k1), atol=1e-9)
+    assert radial.kappa_to_k1(radial.k1_to_kappa(k1, f, size), f, size) == pytest.approx(k1)
+
+
+def test_undistort_jacobian_is_inverse_of_distortion_jacobian():
+    y = np.random.default_rng(2).uniform(-0.6, 0.6, (20, 2))
+    kappa, h = -0.08, 1e-7
+    _, Dinv = radial._undistort_with_jacobian(y, kappa)
+    for k in range(2):
+        d = np.zeros(2)
+        d[k] = h
+        num = (radial.undistort(y + d, kappa) - radial.undistort(y - d, kappa)) / (2 * h)
+        np.testing.assert_allclose(Dinv[:, :, k], num, atol=1e-6)
+
+
+def test_sampson_distorted_is_zero_on_exact_data():
+    sc = synthetic.random_two_view(np.random.default_rng(11), n_points=100, focal_range=(0.7, 1.5), pp_offset=0.0)
+    x1, x2 = synthetic.through_lens(sc.x1, sc.K1, -0.1), synthetic.through_lens(sc.x2, sc.K2, 0.02)
+    k1, k2 = radial.k1_to_kappa(-0.1, sc.f1, sc.size1), radial.k1_to_kappa(0.02, sc.f2, sc.size2)
+    assert np.max(np.abs(radial.sampson_distorted(sc.F, x1, x2, sc.size1, sc.size2, k1, k2))) < 1e-6
+
+
+# ------------------------------------------------------------------------------------ per pair
+
+
+def _truth(pr: synthetic.LensPair) -> np.ndarray:
+    return np.array([radial.k1_to_kappa(pr.k1[0], pr.scene.f1, pr.scene.size1),
+                     radial.k1_to_kappa(pr.k1[1], pr.scene.f2, pr.scene.size2)])
+
+
+def _focal_errors(F, pr: synthetic.LensPair) -> float:
+    f1, f2, st, _ = hartley.focal_lengths_batch(F[None], pr.scene.pp1, pr.scene.pp2)
+    return np.inf if st[0] else max(abs(f1[0] / pr.scene.f1 - 1), abs(f2[0] / pr.scene.f2 - 1))
+
+
+@pytest.mark.parametrize("seed, k1", [(3, (-0.2, -0.2)), (4, (-0.15, 0.05)), (5, (0.0, 0.0)), (6, (-0.05, -0.12))])
+def test_estimate_pair_recovers_kappa_within_its_sigma(seed, k1):
+    pr = synthetic.random_lens_pair(np.random.default_rng(seed), k1=k1, focal_range=(0.9, 1.5))
+    est = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
+    assert est.status is DistortionStatus.OK
+    assert np.all(np.abs(est.kappa - _truth(pr)) < 4 * est.sigma + 1e-4), (est.kappa, _truth(pr), est.sigma)
+    assert np.all(est.sigma < 0.01) and np.isfinite(est.F).all()
+
+
+def test_focal_after_the_lens_and_not_without_it():
+    pr = synthetic.random_lens_pair(np.random.default_rng(7), k1=(-0.2, -0.2), noise_px=0.3, outlier_ratio=0.05,
+                                    n_points=600, focal_range=(0.9, 1.5))
+    est = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
+    assert _focal_errors(est.F, pr) < 0.03
+    assert not _focal_errors(fundamental.estimate_fundamental(pr.x1, pr.x2).F, pr) < 0.1  # ignoring the lens
+
+
+def test_shared_kappa_option():
+    pr = synthetic.random_lens_pair(np.random.default_rng(8), k1=(-0.12, -0.12), focal_range=(0.9, 1.5))
+    est = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2, shared=True)
+    assert est.usable and est.kappa[0] == est.kappa[1]
+    assert np.min(np.abs(est.kappa[0] - _truth(pr))) < 4 * est.sigma[0] + 3e-3
+
+
+def test_bad_input_gives_a_status_not_an_exception():
+    pr = synthetic.random_lens_pair(np.random.default_rng(9), k1=(-0.1, -0.1), n_points=40)
+    assert radial.estimate_pair(pr.x1[:20], pr.x2[:20], pr.scene.size1, pr.scene.size2).status \
+        is DistortionStatus.TOO_FEW
+    x = np.full((100, 2), 10.0)
+    assert not radial.estimate_pair(x, x, (640, 480), (640, 480)).usable
+    nanx = pr.x1.copy()
+    nanx[:5] = np.nan
+    est = radial.estimate_pair(nanx, pr.x2, pr.scene.size1, pr.scene.size2)
+    assert np.all(np.isfinite(est.kappa)) or not est.usable
+
+
+def test_few_matches_are_reported_unidentified_rather_than_guessed():
+    rng = np.random.default_rng(10)
+    statuses = []
+    for _ in range(5):
+        pr = synthetic.random_lens_pair(rng, k1=(-0.1, -0.1), noise_px=1.5, outlier_ratio=0.0, n_points=32,
+                                        focal_range=(2.0, 4.0))
+        est = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
+        statuses.append(est.status)
+        if est.usable:  # when it does claim a value, the value is within its sigma
+            assert np.all(np.abs(est.kappa - _truth(pr)) < 4 * est.sigma + 1e-3)
+    assert DistortionStatus.UNIDENTIFIED in statuses
+
+
+def test_block_bootstrap_only_widens():
+    pr = synthetic.random_lens_pair(np.random.default_rng(12), k1=(-0.1, -0.05), outlier_ratio=0.05, n_points=300,
+                                    focal_range=(0.9, 1.5))
+    a = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
+    b = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2, radial.DistortionOptions(block_bootstrap=10))
+    np.testing.assert_allclose(a.kappa, b.kappa)
+    assert np.all(b.sigma >= a.sigma - 1e-12) and np.all(np.isfinite(b.cov))
+
+
+# ------------------------------------------------------------------------------------- pooling
+
+
+def _fake(n1, n2, k, cov=None, status=DistortionStatus.OK):
+    cov = np.diag([1e-6, 1e-6]) if cov is None else cov
+    return radial.PairDistortion(n1, n2, status, np.asarray(k, float), np.asarray(cov, float), None, 100)
+
+
+def test_pool_weighted_mean_and_outlier():
+    pairs = [_fake("a", "b", [-0.050, -0.030]), _fake("a", "c", [-0.051, 0.010]), _fake("b", "c", [-0.031, 0.011]),
+             _fake("a", "d", [0.100, 0.0]),  # a wrong pair: Cauchy-downweighted
+             _fake("b", "d", [-0.030, 0.002]), _fake("c", "d", [0.0105, 0.0021])]
+    out = radial.pool_images(pairs, ["a", "b", "c", "d", "e"])
+    assert out["a"].kappa == pytest.approx(-0.0505, abs=2e-3)
+    assert out["b"].kappa == pytest.approx(-0.0303, abs=1e-3)
+    assert out["c"].status is DistortionStatus.OK and out["c"].num_pairs == 3
+    assert out["e"].status is DistortionStatus.UNIDENTIFIED and out["e"].kappa == 0.0
+
+
+def test_pool_ignores_unusable_pairs_and_shares_groups():
+    pairs = [_fake("a", "b", [-0.05, -0.05]), _fake("a", "c", [0.3, 0.3], status=DistortionStatus.UNIDENTIFIED),
+             _fake("b", "c", [-0.049, -0.051])]
+    out = radial.pool_images(pairs, ["a", "b", "c"], group_of={"a": 0, "b": 0, "c": 0})
+    assert len({v.kappa for v in out.values()}) == 1
+    assert out["a"].kappa == pytest.approx(-0.05, abs=1e-3)
+
+
+def test_pool_sigma_covers_scatter():
+    """Pairs that disagree beyond their covariances widen the pooled sigma (chi-square per dof)."""
+    pairs = [_fake("a", "b", [-0.05 + d, -0.05 - d], np.diag([1e-8, 1e-8])) for d in (0.004, -0.004, 0.002, -0.002)]
+    assert radial.pool_images(pairs, ["a", "b"])["a"].sigma > 1e-3
+
+
+# --------------------------------------------------------------------------------- the lens stage
+
+
+SIZE = (1536, 1024)
+
+
+def _lens_scene(rng, *, n_cams=5, k1=-0.2, focal=1380.0, noise_px=0.4, outliers=0.05, n_points=2000,
+                max_matches=400):
+    """A snapshot of cameras on an arc around a box of points, each through its own SIMPLE_RADIAL lens."""
+    from colmap_hartley.database import ImageRecord, PairMatches, Snapshot, TwoViewConfig
+
+    w, h = SIZE
+    X = rng.uniform([-3, -2, -1.5], [3, 2, 1.5], (n_points, 3))
+    images, keypoints, seen, truth = {}, {}, {}, {}
+    for i in range(n_cams):
+        a = np.radians(np.linspace(-40, 40, n_cams)[i] + rng.uniform(-3, 3))
+        C = np.array([10 * np.sin(a), rng.uniform(-1.5, 1.5), -10 * np.cos(a)])
+        R = synthetic.look_at(C, rng.uniform([-1.5, -1.0, -1.0], [1.5, 1.0, 1.0]), roll=rng.uniform(-0.2, 0.2))
+        K = geometry.intrinsics(focal, (w / 2, h / 2))
+        Xc = (X - C) @ R.T
+        y = Xc[:, :2] / Xc[:, 2:3]
+        x = synthetic.through_lens(geometry.project(K, Xc), K, k1) + rng.normal(0, noise_px, (n_points, 2))
+        inside = (Xc[:, 2] > 0.1) & (x > 0).all(1) & (x < SIZE).all(1) & (np.einsum("ni,ni->n", y, y) < 1 / (3 * -k1))
+        name = f"{i:04d}.jpg"
+        images[name] = ImageRecord(name, i + 1, i + 1, w, h, "SIMPLE_RADIAL", (1.2 * w, w / 2, h / 2, 0.0), False)
+        keypoints[name], seen[name] = x, inside
+        truth[name] = (focal, k1)
+    names = sorted(images)
+    pairs = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            both = np.flatnonzero(seen[a] & seen[b])
+            if len(both) > max_matches:
+                both = np.sort(rng.choice(both, max_matches, replace=False))
+            m = np.c_[both, both]
+            out = np.flatnonzero(rng.random(len(m)) < outliers)
+            m[out, 1] = rng.integers(0, n_points, len(out))  # outliers: wrong partners
+            pairs.append(PairMatches(a, b, m, TwoViewConfig.UNCALIBRATED, len(m)))
+    return Snapshot(Path("synthetic.db"), images, keypoints, pairs), truth
+
+
+def test_lens_stage_recovers_focal_and_k1_where_the_pinhole_model_does_not():
+    from colmap_hartley import pairs as pairs_stage
+    from colmap_hartley.pipeline import image_inputs
+
+    snap, truth = _lens_scene(np.random.default_rng(5))
+    observed = pairs_stage.estimate_pairs(snap, fundamental.FundamentalOptions(), seed=0)
+    images_in = image_inputs(snap.images)
+    result = lens.calibrate(snap, observed, images_in, calibration.CalibrationOptions(),
+                            fundamental.FundamentalOptions(), radial.DistortionOptions(), seed=0)
+    errs = [abs(f.focal / truth[n][0] - 1) for n, f in result.calibration.images.items() if f.focal is not None]
+    assert len(errs) >= 4 and np.median(errs) < 0.02
+    for n, v in result.lenses.items():
+        assert v.status is DistortionStatus.OK and abs(v.k1 - truth[n][1]) < 0.02
+        assert np.isfinite(v.k1_sigma) and v.k1_sigma > 0
+    assert all(np.isfinite(f.sigma) for f in result.calibration.images.values() if f.focal is not None)
+    plain = lens.calibrate(snap, observed, images_in, calibration.CalibrationOptions(),
+                           fundamental.FundamentalOptions(), radial.DistortionOptions(enabled=False), seed=0)
+    assert not plain.lenses
+    perr = [abs(f.focal / truth[n][0] - 1) for n, f in plain.calibration.images.items() if f.focal is not None]
+    assert not perr or np.median(perr) > 5 * np.median(errs)
+    # "ok" means within 10 % (without the lens model it is the pinhole answer the user asked for)
+    for n, f in result.calibration.images.items():
+        if f.status is calibration.FocalStatus.OK:
+            assert abs(f.focal / truth[n][0] - 1) < 0.10, (n, f)

@@ -1,0 +1,204 @@
+"""Model selection after mapping (camera sharing, principal points) on small synthetic models with exact
+truth and Gaussian noise; about 20 s."""
+
+import math
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_hartley import selection as S
+from colmap_hartley.selection import Choice
+
+OPTIONS = S.SelectionOptions()
+
+W, H = 1024, 768
+
+
+def _look_at(centre, target, rng, jitter_deg=3.0):
+    z = target - centre
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])  # rows: camera axes in world
+    a = np.radians(rng.normal(0, jitter_deg, 3))
+    Rj = pycolmap.Rotation3d(np.array([math.sin(a[0] / 2), math.sin(a[1] / 2), math.sin(a[2] / 2),
+                                       1.0])).matrix()  # small random rotation (quaternion xyzw, normalised)
+    R = Rj @ R
+    return R, -R @ centre
+
+
+def synthetic(focals, *, pps=None, shared=True, noise=0.3, n_points=700, seed=0, k=0.0, model_focal=None):
+    """A model of len(focals) views of a box of points; observations = exact projections + noise.
+    `shared`: the model gives all images ONE camera (started at `model_focal`, default the median);
+    otherwise one camera each at its true focal. Principal points: `pps` (true) but every model
+    camera starts at the image centre."""
+    rng = np.random.default_rng(seed)
+    n = len(focals)
+    pps = pps if pps is not None else [(W / 2, H / 2)] * n
+    X = rng.uniform([-2, -1.5, -1], [2, 1.5, 1], (n_points, 3))
+    angles = np.linspace(-0.6, 0.6, n)
+    poses = []
+    for a in angles:
+        c = np.array([7 * math.sin(a), rng.normal(0, 0.4), -7 * math.cos(a)])
+        poses.append(_look_at(c, rng.normal(0, 0.3, 3), rng))
+    true_cams = [pycolmap.Camera(model="SIMPLE_RADIAL", width=W, height=H, params=[f, pp[0], pp[1], k])
+                 for f, pp in zip(focals, pps)]
+    rec = pycolmap.Reconstruction()
+    f0 = model_focal if model_focal is not None else float(np.median(focals))
+    if shared:
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(model="SIMPLE_RADIAL", width=W, height=H,
+                                                        params=[f0, W / 2, H / 2, k], camera_id=1))
+    else:
+        for i, f in enumerate(focals):
+            rec.add_camera_with_trivial_rig(pycolmap.Camera(model="SIMPLE_RADIAL", width=W, height=H,
+                                                            params=[f, W / 2, H / 2, k], camera_id=i + 1))
+    obs_idx = [{} for _ in range(n)]
+    for i, ((R, t), cam) in enumerate(zip(poses, true_cams)):
+        Xc = X @ R.T + t
+        uv = np.asarray(cam.img_from_cam(Xc, check_cheirality=False))
+        uv += rng.normal(0, noise, uv.shape)
+        ok = (Xc[:, 2] > 0) & (uv[:, 0] > 0) & (uv[:, 0] < W) & (uv[:, 1] > 0) & (uv[:, 1] < H)
+        kps = uv[ok]
+        cid = 1 if shared else i + 1
+        frame = pycolmap.Frame()
+        frame.frame_id = i + 1
+        frame.rig_id = cid
+        frame.add_data_id(pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, cid), i + 1))
+        rec.add_frame(frame)
+        im = pycolmap.Image(name=f"{i:04d}.png", keypoints=kps, camera_id=cid, image_id=i + 1)
+        im.frame_id = i + 1
+        rec.add_image(im)
+        rec.frames[i + 1].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+        rec.register_frame(i + 1)
+        for j, p in enumerate(np.flatnonzero(ok)):
+            obs_idx[i][p] = j
+    for p in range(n_points):
+        els = [pycolmap.TrackElement(i + 1, obs_idx[i][p]) for i in range(n) if p in obs_idx[i]]
+        if len(els) >= 2:
+            rec.add_point3D(X[p], pycolmap.Track(els))
+    return rec
+
+
+def focal_errors(rec, focals):
+    return np.array([rec.cameras[rec.images[i + 1].camera_id].params[0] / f - 1 for i, f in enumerate(focals)])
+
+
+@pytest.fixture(autouse=True)
+def quiet():
+    pycolmap.logging.minloglevel = 2
+
+
+def test_split_and_merge_keep_the_model():
+    rec = synthetic([1100.0] * 5, noise=0.0)
+    obs = S.observations(rec)
+    r0 = S.residuals(rec, obs)
+    sp = S.split_cameras(rec)
+    assert sp.num_cameras() == 5 and sp.num_rigs() == 5 and sp.num_reg_images() == 5
+    assert sp.num_points3D() == rec.num_points3D()
+    assert np.nanmax(np.abs(S.residuals(sp, obs) - r0)) < 1e-9
+    # cameras re-numbered (the database's new ids after a split) keep the model too
+    ids = {i: 100 + i for i in sp.images}
+    renamed = S.reassign_cameras(sp, {100 + i: sp.cameras[sp.images[i].camera_id] for i in sp.images}, ids)
+    assert sorted(renamed.cameras) == [101, 102, 103, 104, 105]
+    assert np.nanmax(np.abs(S.residuals(renamed, obs) - r0)) < 1e-9
+
+
+def test_nested_test_numbers():
+    small = S.Fit("a", None, rss=1100.0, num_observations=1000, num_intrinsics=2, num_structure=900, seconds=0,
+                  usable=True)
+    large = S.Fit("b", None, rss=1000.0, num_observations=1000, num_intrinsics=12, num_structure=900, seconds=0,
+                  usable=True)
+    t = S.nested_test(small, large)
+    assert large.dof == 2000 - 900 - 12
+    s2 = 1000.0 / large.dof
+    assert t["F"] == pytest.approx((100.0 / 10) / s2)
+    assert t["delta_bic"] == pytest.approx(100.0 / s2 - 10 * math.log(2000))
+    with pytest.raises(ValueError):
+        S.nested_test(large, small)
+
+
+def test_one_camera_stays_shared():
+    focals = [1200.0] * 7
+    rec = synthetic(focals, noise=0.3)
+    fit, dec = S.select_cameras(rec, OPTIONS, num_threads=1)
+    out = fit.rec
+    assert dec[0].choice is Choice.KEEP_SHARED, dec[0].why
+    assert dec[0].stats["F"] < 3
+    assert out.num_cameras() == 1
+    assert np.all(np.abs(focal_errors(out, focals)) < 0.01)
+
+
+def test_wrong_merge_is_split():
+    focals = [1000.0, 1080.0, 1160.0, 1240.0, 1320.0, 1400.0, 1480.0]
+    rec = synthetic(focals, noise=0.3)
+    rec = S.refine(rec, "merged", obs=S.observations(rec), options=OPTIONS, num_threads=1).rec  # after its BA
+    assert np.max(np.abs(focal_errors(rec, focals))) > 0.1
+    fit, dec = S.select_cameras(rec, OPTIONS, num_threads=1)
+    out = fit.rec
+    d = dec[0]
+    assert d.choice is Choice.SPLIT, d.why
+    assert d.stats["significant"] and d.stats["bic_prefers_large"] and d.stats["images_changed"] >= 3
+    assert out.num_cameras() == len(focals)
+    assert np.all(np.abs(focal_errors(out, focals)) < 0.01)
+    rec_dict = d.to_json()
+    assert rec_dict["choice"] == "split" and "F" in rec_dict["stats"] and "per_image" in rec_dict["stats"]
+
+
+def test_principal_point_freed_only_when_off_centre():
+    focals = [1150.0] * 6
+    rng = np.random.default_rng(3)
+    pps = [(W / 2 + rng.uniform(-120, 120), H / 2 + rng.uniform(-90, 90)) for _ in focals]
+    pps[0] = (W / 2 + 2.0, H / 2 - 1.0)  # this one is at the centre (2 px)
+    rec = synthetic(focals, pps=pps, shared=False, noise=0.3)
+    obs = S.observations(rec)
+    fixed = S.refine(rec, "fixed", obs=obs, options=OPTIONS, num_threads=1)
+    fit, d = S.select_principal_points(fixed, OPTIONS, num_threads=1, obs=obs)
+    out = fit.rec
+    assert d.choice is Choice.PP_FREE and d.freed
+    per = {c["camera_id"]: c for c in d.stats["per_camera"]}
+    # camera 1 (2 px off) is not material on its own, but determined: freed with the others
+    assert not per[1]["material"] and per[1]["free"], per[1]["why"]
+    assert sum(c["material"] for c in per.values()) >= 3, d.why
+    for cid, cam in out.cameras.items():
+        true = pps[cid - 1]
+        assert math.hypot(cam.principal_point_x - true[0], cam.principal_point_y - true[1]) < 5
+    assert np.all(np.abs(focal_errors(out, focals)) < 0.01)
+
+
+def test_alternation_reaches_a_subset_optimum():
+    """pycolmap frees all principal points or none: a subset by block-coordinate descent must reach
+    the optimum of that subset model (checked against freeing all where the others are exact)."""
+    focals = [1150.0] * 5
+    pps = [(W / 2 + 80, H / 2 - 60), (W / 2 - 90, H / 2 + 40), (W / 2, H / 2), (W / 2, H / 2), (W / 2, H / 2)]
+    rec = synthetic(focals, pps=pps, shared=False, noise=0.3)
+    obs = S.observations(rec)
+    fixed = S.refine(rec, "fixed", obs=obs, options=OPTIONS, num_threads=1)
+    sub = S.refine(fixed.rec, "subset", obs=obs, refine_pp={1, 2}, options=OPTIONS, num_threads=1)
+    allf = S.refine(fixed.rec, "all", obs=obs, refine_pp=True, options=OPTIONS, num_threads=1)
+    assert sub.rss < fixed.rss
+    assert sub.rss >= allf.rss - 1e-6
+    # the three at the centre are exact, so freeing them gains only noise: about 2 x 3 / 2 chi^2 units
+    assert (sub.rss - allf.rss) / allf.sigma ** 2 < 20
+    for cid in (1, 2):
+        cam = sub.rec.cameras[cid]
+        assert math.hypot(cam.principal_point_x - pps[cid - 1][0], cam.principal_point_y - pps[cid - 1][1]) < 5
+
+
+def _pp_decision(rec):
+    obs = S.observations(rec)
+    fixed = S.refine(rec, "fixed", obs=obs, options=OPTIONS, num_threads=1)
+    return S.select_principal_points(fixed, OPTIONS, num_threads=1, obs=obs)
+
+
+def test_principal_point_stays_when_at_centre():
+    fit, d = _pp_decision(synthetic([1150.0] * 6, shared=False, noise=0.3))
+    assert d.choice is Choice.PP_CENTRE and not d.freed
+    assert all((c.principal_point_x, c.principal_point_y) == (W / 2, H / 2) for c in fit.rec.cameras.values())
+
+
+def test_two_views_keep_the_centre():
+    _fit, d = _pp_decision(synthetic([1150.0, 1150.0], pps=[(W / 2 + 100, H / 2), (W / 2 - 80, H / 2 + 50)],
+                                     shared=False))
+    assert d.choice is Choice.PP_CENTRE and "too few views" in d.why
