@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from tqdm import tqdm
 
 from colmap_hartley import calibration, pairs, radial
 from colmap_hartley.radial import DistortionOptions, DistortionStatus
@@ -81,10 +82,15 @@ def _size(snap: Snapshot, name: str) -> tuple[int, int]:
 
 def _kappa_nuisance(snap: Snapshot, geometries: list[pairs.PairGeometry], kappa: dict[str, float],
                     pooled: radial.PooledDistortion, options: DistortionOptions,
-                    max_pair_sigma: float) -> tuple[calibration.Nuisance, dict[tuple[str, str], str]]:
-    """The kappas as a nuisance of the focal fit, and the pairs whose focal they leave undetermined."""
+                    calibration_options: calibration.CalibrationOptions
+                    ) -> tuple[calibration.Nuisance, dict[tuple[str, str], str]]:
+    """The kappas as a nuisance of the focal fit, and the pairs whose focal they leave undetermined
+    (of the pairs the calibration can use at all)."""
     jac, not_separable = {}, {}
+    max_pair_sigma = calibration_options.max_pair_sigma
     for g in geometries:
+        if len(g.x1) < calibration_options.min_inliers or g.homography_ratio > calibration_options.max_homography_ratio:
+            continue
         # The inliers are undistorted pixels; the sensitivity is measured from the observed ones.
         s1, s2 = _size(snap, g.name1), _size(snap, g.name2)
         x1 = radial.distort_pixels(g.x1, s1, kappa.get(g.name1, 0.0))
@@ -162,10 +168,19 @@ def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dic
         pd.append(radial.estimate_pair(x1, x2, _size(snap, g.name1), _size(snap, g.name2), o, g.name1, g.name2,
                                        F_init=g.F, seed=seed))
 
+    kept = {(g.name1, g.name2): g for g in observed}
+
     def run(pooled: radial.PooledDistortion):
         kappa = {n: v.kappa for n, v in pooled.images.items()}
-        geometries = pairs.estimate_pairs(snap, fundamental_options, seed=seed, kappa=kappa, progress=progress)
-        nuisance, not_separable = _kappa_nuisance(snap, geometries, kappa, pooled, o, options.max_pair_sigma)
+        geometries = []
+        for pm in tqdm(snap.pairs, desc="pairs (undistorted)", unit="pair", disable=not progress):
+            if not kappa.get(pm.name1) and not kappa.get(pm.name2):  # no lens on either: the pinhole F stands
+                g = kept.get((pm.name1, pm.name2))
+            else:
+                g = pairs.estimate_pair(snap, pm, fundamental_options, seed=seed, kappa=kappa)
+            if g is not None:
+                geometries.append(g)
+        nuisance, not_separable = _kappa_nuisance(snap, geometries, kappa, pooled, o, options)
         calib = calibration.calibrate(_inputs(geometries, not_separable), images_in, options, seed=seed,
                                       nuisances=[nuisance])
         return geometries, calib
@@ -176,8 +191,13 @@ def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dic
     if any(len(g) > 1 for g in calib.groups):
         lens_group, notes = _lens_groups(pd, names, o, calib.groups, pooled)
         if len(set(lens_group.values())) < len(names):
-            pooled = radial.pool(pd, names, o, group_of=lens_group)
-            geometries, calib = run(pooled)
+            grouped = radial.pool(pd, names, o, group_of=lens_group)
+            # Calibrate again only where one lens per camera moves a kappa noticeably (a quarter of its
+            # sigma): the focal lengths would not move either.
+            if any(abs(grouped.images[n].kappa - pooled.images[n].kappa) > 0.25 * grouped.images[n].sigma
+                   for n in names):
+                pooled = grouped
+                geometries, calib = run(pooled)
     return LensCalibration(calib, geometries, _lenses(pooled, calib, images_in), pd, notes)
 
 

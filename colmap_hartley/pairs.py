@@ -50,20 +50,25 @@ def verified_matches(snapshot: Snapshot, pm, kappa: dict[str, float] | None = No
     return x1, x2
 
 
+def estimate_pair(snapshot: Snapshot, pm, options: fundamental.FundamentalOptions, *, seed: int,
+                  kappa: dict[str, float] | None = None) -> PairGeometry | None:
+    """Robust F of one verified pair `pm` (a `database.PairMatches`), of its matches undistorted with
+    the images' `kappa` when given; None when it has too few matches or gives no F."""
+    if len(pm.matches) < options.min_matches:
+        return None
+    x1, x2 = verified_matches(snapshot, pm, kappa)
+    est = fundamental.estimate_fundamental(x1, x2, options, seed=seed)
+    if not est.ok:
+        logger.debug("pair %s / %s: %s", pm.name1, pm.name2, est.status)
+        return None
+    m = est.inlier_mask
+    return PairGeometry(pm.name1, pm.name2, est.F, x1[m], x2[m], pm.matches[m, 0], pm.matches[m, 1], est.stats,
+                        initial_pair.homography_ratio(x1[m], x2[m], options.max_error))
+
+
 def estimate_pairs(snapshot: Snapshot, options: fundamental.FundamentalOptions, *, seed: int,
-                   kappa: dict[str, float] | None = None, progress: bool = False) -> list[PairGeometry]:
-    """Robust F of every verified pair of the snapshot (pairs that give none are left out), of the
-    matches undistorted with the images' `kappa` when given."""
-    out = []
-    for pm in tqdm(snapshot.pairs, desc="pairs", unit="pair", disable=not progress):
-        if len(pm.matches) < options.min_matches:
-            continue
-        x1, x2 = verified_matches(snapshot, pm, kappa)
-        est = fundamental.estimate_fundamental(x1, x2, options, seed=seed)
-        if not est.ok:
-            logger.debug("pair %s / %s: %s", pm.name1, pm.name2, est.status)
-            continue
-        m = est.inlier_mask
-        out.append(PairGeometry(pm.name1, pm.name2, est.F, x1[m], x2[m], pm.matches[m, 0], pm.matches[m, 1],
-                                est.stats, initial_pair.homography_ratio(x1[m], x2[m], options.max_error)))
-    return out
+                   progress: bool = False) -> list[PairGeometry]:
+    """Robust F of every verified pair of the snapshot (pairs that give none are left out)."""
+    out = (estimate_pair(snapshot, pm, options, seed=seed)
+           for pm in tqdm(snapshot.pairs, desc="pairs", unit="pair", disable=not progress))
+    return [g for g in out if g is not None]

@@ -777,7 +777,8 @@ def focal_kappa_jacobian(x1: np.ndarray, x2: np.ndarray, size1: tuple[int, int],
     F0, r0 = _fit_F_irls(P, P.undistorted(kappa1, kappa2), 1.0, None, 8)
     scale = 2.385 * max(_mad_sigma(r0), 0.05)
     F0, _ = _fit_F_irls(P, P.undistorted(kappa1, kappa2), scale, F0, 8)
-    Fs = [P.F_pixels(_fit_F_irls(P, P.undistorted(kappa1 + d1, kappa2 + d2), scale, F0, 8)[0])
+    # A small step from a converged F: three reweightings settle it.
+    Fs = [P.F_pixels(_fit_F_irls(P, P.undistorted(kappa1 + d1, kappa2 + d2), scale, F0, 3)[0])
           for d1, d2 in ((step, 0), (-step, 0), (0, step), (0, -step))]
     f1, f2, st, _ = hartley.focal_lengths_batch(np.array(Fs), P.c1, P.c2)
     J = np.full((2, 2), np.nan)

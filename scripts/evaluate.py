@@ -484,10 +484,11 @@ def _mm(st: dict, fmt="{:.1f}") -> str:
 
 def _vs_colmap(a: dict, colmap: dict | None) -> str:
     """Median final focal error minus COLMAP's (points; negative: better), and registered images."""
-    if colmap is None or a is colmap or not a["focal_after_abs_err_pct"] or not colmap["focal_after_abs_err_pct"]:
+    if colmap is None or a is colmap:
         return "–"
-    d = a["focal_after_abs_err_pct"]["median"] - colmap["focal_after_abs_err_pct"]["median"]
-    return f"{d:+.2f}; reg {a['registered'] - colmap['registered']:+d}"
+    ours, theirs = ((x["focal_after_abs_err_pct"] or {}).get("median") for x in (a, colmap))
+    d = "–" if ours is None or theirs is None else f"{ours - theirs:+.2f}"
+    return f"{d}; reg {a['registered'] - colmap['registered']:+d}"
 
 
 def _ok_cell(a: dict) -> str:
