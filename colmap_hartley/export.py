@@ -16,7 +16,6 @@ import argparse
 import json
 import logging
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -27,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from colmap_hartley import geometry
+from colmap_hartley import files, geometry
 from colmap_hartley.validation import check_fields
 
 if TYPE_CHECKING:  # the rendering child process must not pay for importing pycolmap
@@ -86,8 +85,8 @@ def _write_points(xyz: np.ndarray, rgb: np.ndarray, path: Path) -> None:
         vertex[k] = xyz[:, i]
     for i, k in enumerate(("red", "green", "blue")):
         vertex[k] = rgb[:, i]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as fh:
+    files.make_dirs(path.parent, what="the point cloud's folder")
+    with files.atomic_file(path, what="the point cloud") as fh:
         fh.write(_PLY_HEADER.format(n=len(xyz)).encode("ascii"))
         fh.write(vertex.tobytes())
 
@@ -103,7 +102,7 @@ def write_ply(reconstruction: pycolmap.Reconstruction, path: str | os.PathLike) 
         The number of points written.
 
     Raises:
-        OSError: If the file cannot be written.
+        files.WriteFailed: If the file cannot be written (nothing partial is left).
     """
     path = Path(path)
     xyz, rgb = _points_and_colours(reconstruction)
@@ -399,8 +398,11 @@ def _render_files(
     image = render(points, colours, cameras, width, height)
     if image.shape[:2] != (height, width):
         raise RuntimeError(f"{backend} returned an image of shape {image.shape}, expected {(height, width)}")
-    if not cv2.imwrite(str(png_path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"Could not write {png_path}")
+    # Encoded in memory: cv2.imwrite aborts the process (libpng) when the disk fills up.
+    ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    Path(png_path).write_bytes(png.tobytes())
 
 
 # --------------------------------------------------------------------------------------------------
@@ -428,7 +430,8 @@ def render_png(
     The view looks from behind and above the cameras at the points' robust centre and frames the points
     (ignoring the farthest 5 %) and all cameras; frusta are drawn at 8 % of the scene's size. Rendering
     happens in a child process, trying ``backends`` in order; if all fail, a warning is logged and no PNG
-    is written. This function never raises because of rendering.
+    is written. This function never raises because of rendering; a PNG that cannot be written is
+    :class:`files.WriteFailed` (nothing partial is left).
 
     Args:
         reconstruction: The model to draw.
@@ -440,7 +443,7 @@ def render_png(
     if unknown:
         raise ValueError(f"Unknown rendering backend(s) {unknown}; choose from {BACKENDS}")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    files.make_dirs(path.parent, what="the rendering's folder")
     t0 = time.perf_counter()
     xyz, rgb = _points_and_colours(reconstruction)
     cameras = _camera_records(reconstruction)
@@ -481,7 +484,8 @@ def render_png(
             if _is_blank(tmp_png):
                 logger.warning("Rendering with %s gave a blank image; trying the next back end", backend)
                 continue
-            shutil.move(tmp_png, path)  # also across file systems, unlike os.replace
+            # Copied whole under a temporary name next to `path`: the temporary folder may be on another disk.
+            files.write_bytes(path, tmp_png.read_bytes(), what="the rendering")
             logger.info(
                 "Rendered %d points and %d cameras to %s with %s (%.1f s)",
                 len(xyz), len(cameras), path, backend, time.perf_counter() - t0,

@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from colmap_hartley import files
 from colmap_hartley.calibration import Calibration, FocalStatus, PairEstimate, PairStatus, SharingDecision
 from colmap_hartley.initial_pair import SeedChoice
 from colmap_hartley.statuses import describe
@@ -134,16 +133,9 @@ class Report:
 
 
 def write_json(path: Path, data) -> Path:
-    """`data` as indented JSON at `path`, through a temporary file renamed into place (never half a file)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """`data` as indented JSON at `path` in UTF-8 (image names as they are, not escaped), through a
+    temporary file renamed into place (never half a file; :class:`files.WriteFailed` if it cannot be)."""
+    return files.write_text(path, json.dumps(data, indent=2, ensure_ascii=False), what="the report")
 
 
 def build_report(*, database: Path, backup: Path | None, output: Path, images: dict, calibration: Calibration,
