@@ -1,4 +1,4 @@
-"""The COLMAP database boundary: checks, backup, readers and the one writer of focal lengths.
+"""The COLMAP database boundary: checks, locks, integrity, backup, readers and the one writer.
 
 Everything here is keyed by IMAGE NAME: COLMAP's image ids depend on the order in which a
 multi-threaded extractor finished, so they differ from run to run.
@@ -18,6 +18,21 @@ Why raw ``sqlite3`` and not ``pycolmap.Database`` (verified against pycolmap 4.2
 * A ``pycolmap.Database`` that another part of the process keeps open is just another sqlite
   connection: our write waits up to ``timeout`` seconds for its locks and otherwise fails cleanly.
 
+Faults of the user's file (issue 12; measured with pycolmap 4.2.1, see the README's "Reliability"):
+
+* COLMAP sets no busy timeout and every ``pycolmap.Database.open`` writes (``PRAGMA user_version``),
+  so a database another program holds makes every pycolmap call fail at once ("No registered
+  database factory succeeded"). :func:`wait_for_write_access` waits a bounded time for the lock
+  COLMAP will need, writing nothing; :func:`call_colmap` retries a pycolmap call whose open met a
+  lock; :func:`exclusive_use` keeps a second colmap-hartley run out of COLMAP's writing threads (a
+  lock met there aborts the process, uncatchably).
+* :func:`require_intact` runs SQLite's ``quick_check`` and checks the blobs SQLite cannot (sizes
+  against rows x cols, indices, runs of zeros): a damaged file is refused before anything touches it.
+* Reading connections are ``mode=rw`` with ``PRAGMA query_only``, not ``mode=ro``: a read-only
+  connection to a WAL database creates ``-wal``/``-shm`` files it cannot remove and leaves them behind.
+* pycolmap links its own SQLite: its connections and this process's ``sqlite3`` cannot see each other's
+  locks, so the two are only ever used one after the other on a database, never at the same time.
+
 Blob layouts (COLMAP 4.2.1): ``cameras.params`` float64[num_params]; ``keypoints.data``
 float32[rows, cols] with cols in {2, 4, 6} and x, y first (centre of the top-left pixel at
 (0.5, 0.5)); ``matches.data`` and ``two_view_geometries.data`` uint32[rows, 2], column 0 indexing
@@ -27,39 +42,60 @@ with x2^T F x1 = 0 for (image_id1 < image_id2).
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import functools
+import itertools
 import logging
 import math
 import os
+import shutil
 import sqlite3
-from collections.abc import Iterable, Mapping
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import pycolmap
+
+from colmap_hartley import files
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "BACKUP_SUFFIX",
+    "DatabaseDamaged",
     "DatabaseError",
+    "DatabaseLocked",
+    "DatabaseWriteFailed",
     "ImageRecord",
     "PairMatches",
     "Snapshot",
     "TwoViewConfig",
     "backup_database",
+    "call_colmap",
     "check_database",
+    "check_integrity",
+    "create_database",
+    "exclusive_use",
     "focal_length",
+    "image_cameras",
     "image_pair_to_pair_id",
+    "names_with_features",
     "pair_id_to_image_pair",
     "principal_point",
     "read_images",
     "read_keypoints",
     "read_snapshot",
     "read_verified_pairs",
+    "require_intact",
     "share_camera",
     "upgrade_database",
+    "wait_for_write_access",
     "write_calibration",
     "write_focal_lengths",
 ]
@@ -94,6 +130,23 @@ _SQLITE_MAGIC = b"SQLite format 3\x00"
 
 class DatabaseError(Exception):
     """A problem with the user's COLMAP database; ``str(err)`` is one line saying what to do."""
+
+
+class DatabaseLocked(DatabaseError):
+    """Another program (COLMAP's GUI, another tool or run) held the database beyond the lock timeout."""
+
+
+class DatabaseDamaged(DatabaseError):
+    """The file fails SQLite's own check or the blob checks; it was left as it was."""
+
+
+class DatabaseWriteFailed(DatabaseError, files.WriteFailed):
+    """The database, its backup or a new database could not be written (disk full, quota, file size
+    limit, read-only folder); nothing partial was left and the database is as it was."""
+
+
+#: What every refusal says about the user's file.
+_UNCHANGED = "the database was not changed"
 
 
 class TwoViewConfig:
@@ -160,22 +213,74 @@ class PairMatches:
 # Connections and checks
 
 
-def _connect_ro(path: Path) -> sqlite3.Connection:
-    """Read-only connection: never creates the file, never writes (``mode=ro`` URI)."""
-    return sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True, timeout=10.0)
+def _connect(path: Path, mode: str, timeout: float) -> sqlite3.Connection:
+    """A connection that never creates the file; ``isolation_level=None``: no implicit transactions."""
+    return sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode={mode}", uri=True, timeout=timeout,
+                           isolation_level=None)
+
+
+def _writable(path: Path) -> bool:
+    return os.access(path, os.W_OK) and os.access(path.parent, os.W_OK | os.X_OK)
+
+
+def _connect_ro(path: Path, timeout: float = 10.0) -> sqlite3.Connection:
+    """A reading connection: never creates the file, cannot write, leaves no file behind.
+
+    ``mode=rw`` with ``query_only`` rather than ``mode=ro``: on a WAL database a read-only connection
+    creates ``-wal``/``-shm`` and cannot delete them on close; a read-write one deletes them when it is
+    the last to close. In a read-only folder no ``-shm`` can be made, and ``immutable`` is the only way
+    to read a WAL database there (nobody can write it through this path either)."""
+    path = Path(path)
+    if not _writable(path):
+        return _connect(path, "ro&immutable=1", timeout)
+    conn = _connect(path, "rw", timeout)
+    conn.execute("PRAGMA query_only = ON")
+    return conn
+
+
+def _is_lock(exc: sqlite3.Error) -> bool:
+    name = getattr(exc, "sqlite_errorname", "") or ""
+    return name.startswith(("SQLITE_BUSY", "SQLITE_LOCKED")) or "locked" in str(exc)
+
+
+def _sqlite_reason(exc: sqlite3.Error) -> str:
+    """Why SQLite could not write, in a few words."""
+    name = getattr(exc, "sqlite_errorname", "") or ""
+    if name.startswith("SQLITE_FULL"):
+        return "no space left on the device (SQLite: database or disk is full)"
+    if name.startswith("SQLITE_IOERR"):  # also how SQLite reports a file size limit (EFBIG)
+        limit = files.size_limit()
+        return "disk I/O error" + (f" (the file size limit, ulimit -f, is {limit} bytes)" if limit is not None
+                                   else ": disk full, quota or a failing disk?")
+    if name.startswith("SQLITE_READONLY") or "readonly" in str(exc):
+        return "read-only file or folder"
+    if name.startswith("SQLITE_CANTOPEN"):
+        return "cannot open or create the file (read-only or missing folder?)"
+    return f"SQLite: {exc}"
+
+
+def _locked(p: Path, waited: float, tail: str = _UNCHANGED) -> DatabaseLocked:
+    return DatabaseLocked(
+        f"database {p} is locked by another program (waited {waited:g} s): close COLMAP's GUI or the tool "
+        f"writing to it and run again, or wait longer with --lock_timeout SECONDS; {tail}")
+
+
+#: What a refusal in the middle of COLMAP's work says (its finished transactions stay).
+_RESUME = "COLMAP's work so far is kept: run again to resume"
 
 
 def _columns(conn: sqlite3.Connection, table: str) -> set[str]:
     return {row[1] for row in conn.execute(f"PRAGMA table_info({table})")}
 
 
-def check_database(path: str | os.PathLike[str]) -> None:
+def check_database(path: str | os.PathLike[str], *, timeout: float = 10.0) -> None:
     """Raise :class:`DatabaseError` unless ``path`` is a COLMAP 4.2.1-style database.
 
     Rejects a missing path, a directory, a file that is not SQLite, an SQLite file without
     COLMAP's tables, and a COLMAP database of an older schema (no ``rigs``/``frames``: pycolmap
     would migrate it in place on open, see :func:`upgrade_database`). Opens the file read-only:
-    it never creates or modifies it.
+    it never creates or modifies it. A file another program locks for reading (rollback-journal mode)
+    is waited for up to ``timeout`` seconds, then :class:`DatabaseLocked`.
     """
     p = Path(path)
     if not p.exists():
@@ -189,7 +294,7 @@ def check_database(path: str | os.PathLike[str]) -> None:
             raise DatabaseError(f"database file is empty: {p} (delete it and run feature extraction)")
         raise DatabaseError(f"not an SQLite file: {p} (pass the COLMAP database, e.g. database.db)")
     try:
-        conn = _connect_ro(p)
+        conn = _connect_ro(p, timeout)
         try:
             tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
             columns = {t: _columns(conn, t) for t in REQUIRED_SCHEMA if t in tables}
@@ -197,7 +302,9 @@ def check_database(path: str | os.PathLike[str]) -> None:
         finally:
             conn.close()
     except sqlite3.DatabaseError as exc:  # also "file is not a database", "malformed"
-        raise DatabaseError(f"cannot read SQLite database {p}: {exc} (is it corrupt or locked?)") from exc
+        if _is_lock(exc):
+            raise _locked(p, timeout) from exc
+        raise DatabaseDamaged(_damaged_message(p, [f"SQLite cannot read it: {exc}"])) from exc
 
     missing_core = [t for t in _COLMAP_CORE_TABLES if t not in tables]
     if missing_core:
@@ -254,9 +361,12 @@ def backup_database(path: str | os.PathLike[str], *, check: bool = True) -> Path
     Policy: the FIRST backup is kept forever. If ``<path>.hartley-backup`` already exists it is
     returned untouched, because by then the database may already hold this tool's writes and
     overwriting would destroy the user's original. Delete the backup by hand to take a new one.
+
     The copy goes through sqlite3's online-backup API (consistent even with a live WAL) into a
-    temporary file that is renamed into place, so an interrupted backup never leaves a partial
-    file that a later run would mistake for the original.
+    temporary file without a journal (``journal_mode=OFF``: it is deleted on any failure, so no
+    ``-journal`` can stay behind), is ``quick_check``-ed, then renamed into place. Room for it is
+    checked first. Any failure removes every temporary and raises :class:`DatabaseWriteFailed`;
+    the database itself is only read.
     """
     p = Path(path)
     if check:
@@ -265,22 +375,342 @@ def backup_database(path: str | os.PathLike[str], *, check: bool = True) -> Path
     if backup.exists():
         logger.info("keeping existing backup %s (the first backup is never overwritten)", backup)
         return backup
-    tmp = backup.with_name(backup.name + f".tmp-{os.getpid()}")
-    src = _connect_ro(p)
+    if not os.access(p.parent, os.W_OK | os.X_OK):
+        raise DatabaseWriteFailed(f"could not write the backup {backup}: the database's folder is read-only; "
+                                  f"{_UNCHANGED}", backup)
+    files.remove_stale_temporaries(p.parent)
+    wal = Path(f"{p}-wal")
+    need = p.stat().st_size + (wal.stat().st_size if wal.exists() else 0)
     try:
-        dst = sqlite3.connect(tmp)
+        files.check_room(backup, need, what="the backup", tail=f"; {_UNCHANGED}")
+    except files.WriteFailed as exc:
+        raise DatabaseWriteFailed(str(exc), backup) from None
+    tmp = files.temp_name(backup)
+    try:
+        src = _connect_ro(p)
         try:
-            src.backup(dst)
+            dst = sqlite3.connect(tmp, isolation_level=None)
+            try:
+                dst.execute("PRAGMA journal_mode = OFF")
+                src.backup(dst)
+                (result,) = dst.execute("PRAGMA quick_check(1)").fetchone()
+            finally:
+                dst.close()
         finally:
-            dst.close()
+            src.close()
+        if result != "ok":
+            raise DatabaseWriteFailed(f"could not write the backup {backup}: the copy reads back damaged "
+                                      f"({result}); {_UNCHANGED}", backup)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
         os.replace(tmp, backup)
+    except (OSError, sqlite3.Error) as exc:
+        _remove_database_files(tmp)
+        if isinstance(exc, sqlite3.Error) and _is_lock(exc):
+            raise _locked(p, 10.0) from exc
+        reason = _sqlite_reason(exc) if isinstance(exc, sqlite3.Error) else files.describe(exc)
+        raise DatabaseWriteFailed(f"could not write the backup {backup}: {reason}; {_UNCHANGED}", backup) from exc
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        _remove_database_files(tmp)
         raise
-    finally:
-        src.close()
     logger.info("backed up %s to %s", p, backup)
     return backup
+
+
+def _remove_database_files(p: Path) -> None:
+    for suffix in ("", "-journal", "-wal", "-shm"):
+        with contextlib.suppress(OSError):
+            Path(f"{p}{suffix}").unlink(missing_ok=True)
+
+
+def create_database(path: str | os.PathLike[str]) -> bool:
+    """Create an empty COLMAP database at ``path`` unless a file is there; True if this call made it.
+
+    pycolmap creates it under a temporary name in the same folder, which is then hard-linked to
+    ``path`` (a second run creating the same database at the same moment keeps the first one's file)
+    and removed. A failure (disk full, read-only folder) removes the temporary files and raises
+    :class:`DatabaseWriteFailed`: nothing is left at ``path``.
+    """
+    p = Path(path)
+    if p.exists():
+        return False
+    if not os.access(p.parent, os.W_OK | os.X_OK):
+        raise DatabaseWriteFailed(f"could not create database {p}: its folder is not writable", p)
+    tmp = files.temp_name(p)
+    try:
+        pycolmap.Database.open(str(tmp)).close()
+        try:
+            os.link(tmp, p)
+        except FileExistsError:
+            return False
+        except OSError:  # a file system without hard links: a rename (which would replace a racing file)
+            if p.exists():
+                return False
+            os.rename(tmp, p)
+        return True
+    except (RuntimeError, OSError) as exc:
+        raise DatabaseWriteFailed(f"could not create database {p}: COLMAP could not write it: {_no_room(p.parent)}",
+                                  p) from exc
+    finally:
+        _remove_database_files(tmp)
+
+
+def _no_room(folder: Path) -> str:
+    """What may have stopped a write COLMAP gives no reason for."""
+    facts = []
+    with contextlib.suppress(OSError):
+        facts.append(f"{shutil.disk_usage(folder).free / 1e6:.1f} MB free on its disk")
+    limit = files.size_limit()
+    if limit is not None:
+        facts.append(f"ulimit -f {limit} bytes")
+    return "disk full, quota, file size limit or a read-only file?" + (f" ({'; '.join(facts)})" if facts else "")
+
+
+# --------------------------------------------------------------------------------------------
+# Locks and integrity: before anything touches the database
+
+
+def wait_for_write_access(path: str | os.PathLike[str], timeout: float) -> float:
+    """Wait up to ``timeout`` seconds until the database can be written (the lock COLMAP needs to open
+    it); return the seconds waited. Writes nothing and leaves no file.
+
+    ``BEGIN EXCLUSIVE`` + ``ROLLBACK`` with SQLite's busy handler: in WAL mode it waits for another
+    writer only (readers do not stop COLMAP), in rollback-journal mode for readers too (COLMAP's open
+    switches the file to WAL, which needs it alone): exactly when pycolmap can open the file.
+    Raises :class:`DatabaseLocked` after the timeout, :class:`DatabaseWriteFailed` when the file or
+    its folder is read-only.
+    """
+    p = Path(path)
+    t0 = time.monotonic()
+    if not _writable(p):
+        raise DatabaseWriteFailed(f"cannot write database {p}: read-only file or folder; {_UNCHANGED}", p)
+    conn = _connect(p, "rw", timeout)
+    try:
+        conn.execute("BEGIN EXCLUSIVE")
+        conn.execute("ROLLBACK")
+    except sqlite3.OperationalError as exc:
+        if _is_lock(exc):
+            raise _locked(p, timeout) from exc
+        raise DatabaseWriteFailed(f"cannot write database {p}: {_sqlite_reason(exc)}; {_UNCHANGED}", p) from exc
+    finally:
+        conn.close()
+    return time.monotonic() - t0
+
+
+@functools.cache
+def _num_params(model_id: int) -> int | None:
+    try:
+        return len(pycolmap.Camera.create_from_model_name(1, _model_name(model_id), 1.0, 2, 2).params)
+    except (DatabaseError, ValueError, TypeError):
+        return None
+
+
+def _pair_keys(m: np.ndarray) -> np.ndarray:
+    return (m[:, 0].astype(np.uint64) << np.uint64(32)) | m[:, 1].astype(np.uint64)
+
+
+def _blob_problems(conn: sqlite3.Connection) -> Iterator[str]:
+    """What SQLite's check cannot see, because it checks structure, not content: each blob's size
+    against its rows x cols (COLMAP asserts it when reading, in worker threads, where a failure aborts
+    the process), indices inside the keypoint lists, and the traces of a zeroed or random block inside
+    blobs (quick_check misses a zeroed LAST page of an overflow chain): non-finite or far-off keypoints,
+    keypoints of zero size, all-zero descriptors, repeated matches. Lenient about positions: imported
+    or synthetic keypoints may lie a little outside their image."""
+    size = {}
+    for cid, model, w, h, params in conn.execute("SELECT camera_id, model, width, height, params FROM cameras"):
+        n, blob = _num_params(model), params or b""
+        if n is None:
+            yield f"camera {cid}: unknown camera model {model!r}"
+        elif len(blob) != 8 * n:
+            yield f"camera {cid}: {len(blob)} bytes of parameters where its model has {n} numbers"
+        elif not np.all(np.isfinite(np.frombuffer(blob, "<f8"))):
+            yield f"camera {cid}: parameters that are not finite"
+        if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
+            yield f"camera {cid}: size {w!r} x {h!r}"
+        size[cid] = (w, h) if isinstance(w, int) and isinstance(h, int) else (math.inf, math.inf)
+    image_size = {}
+    for iid, name, cid in conn.execute("SELECT image_id, name, camera_id FROM images"):
+        if cid not in size:
+            yield f"image {iid} ({name!r}): its camera {cid!r} does not exist"
+        image_size[iid] = size.get(cid, (math.inf, math.inf))
+    num_keypoints: dict[int, int] = {}
+    for iid, rows, cols, data in conn.execute("SELECT image_id, rows, cols, data FROM keypoints"):
+        nbytes = len(data or b"")
+        if iid not in image_size:
+            yield f"keypoints of image id {iid!r}, which does not exist"
+            continue
+        if not (isinstance(rows, int) and rows >= 0 and cols in (2, 4, 6) and nbytes == 4 * rows * cols):
+            yield f"keypoints of image {iid}: {nbytes} bytes for {rows!r} x {cols!r} float32"
+            continue
+        num_keypoints[iid] = rows
+        if not rows:
+            continue
+        kp = np.frombuffer(data, "<f4").reshape(rows, cols)
+        w, h = image_size[iid]
+        if not np.all(np.isfinite(kp)):
+            yield f"keypoints of image {iid}: values that are not finite"
+        elif not (np.all((kp[:, 0] >= -w) & (kp[:, 0] <= 2 * w)) and np.all((kp[:, 1] >= -h) & (kp[:, 1] <= 2 * h))):
+            yield f"keypoints of image {iid}: far outside its {w} x {h} image"
+        elif (cols == 6 and np.any(kp[:, 2] * kp[:, 5] - kp[:, 3] * kp[:, 4] == 0)) or \
+                (cols == 4 and np.any(kp[:, 2] <= 0)):
+            yield f"keypoints of image {iid}: keypoints of zero size (a block of zeros)"
+    for iid, rows, cols, data in conn.execute("SELECT image_id, rows, cols, data FROM descriptors"):
+        nbytes = len(data or b"")
+        if not (isinstance(rows, int) and isinstance(cols, int) and rows >= 0 and cols > 0
+                and nbytes in (rows * cols, 4 * rows * cols)):
+            yield f"descriptors of image {iid}: {nbytes} bytes for {rows!r} x {cols!r}"
+        elif iid in num_keypoints and rows != num_keypoints[iid]:
+            yield f"descriptors of image {iid}: {rows} for {num_keypoints[iid]} keypoints"
+        elif rows and nbytes == rows * cols and not np.all(np.frombuffer(data, np.uint8).reshape(rows, cols).any(1)):
+            yield f"descriptors of image {iid}: all-zero descriptors (a block of zeros)"  # SIFT's are normalised
+    for table in ("matches", "two_view_geometries"):
+        extra = ", config, F, E, H" if table == "two_view_geometries" else ""
+        for row in conn.execute(f"SELECT pair_id, rows, cols, data{extra} FROM {table}"):
+            pid, rows, cols, data = row[:4]
+            nbytes = len(data or b"")
+            id1, id2 = pair_id_to_image_pair(pid) if isinstance(pid, int) else (None, None)
+            if id1 not in image_size or id2 not in image_size:
+                yield f"{table} of pair id {pid!r}: image id(s) {id1}, {id2} do not exist"
+                continue
+            if not (isinstance(rows, int) and rows >= 0 and cols == 2 and nbytes == 8 * rows):
+                yield f"{table} of images {id1}/{id2}: {nbytes} bytes for {rows!r} x {cols!r} uint32"
+                continue
+            if rows:
+                m = np.frombuffer(data, "<u4").reshape(rows, 2)
+                if int(m[:, 0].max()) >= num_keypoints.get(id1, 0) or int(m[:, 1].max()) >= num_keypoints.get(id2, 0):
+                    yield f"{table} of images {id1}/{id2}: keypoint indices beyond the images' keypoints"
+                elif len(np.unique(_pair_keys(m))) != rows:  # the same correspondence twice: zeroed rows
+                    yield f"{table} of images {id1}/{id2}: repeated matches (a block of zeros)"
+            if extra:
+                config = row[4]
+                if not (isinstance(config, int) and 0 <= config < 64):
+                    yield f"two_view_geometries of images {id1}/{id2}: configuration {config!r}"
+                for name, blob in zip("FEH", row[5:8]):
+                    if blob and (len(blob) != 72 or not np.all(np.isfinite(np.frombuffer(blob, "<f8")))):
+                        yield f"two_view_geometries of images {id1}/{id2}: {name} is not a finite 3 x 3 matrix"
+
+
+def check_integrity(path: str | os.PathLike[str], *, max_problems: int = 10) -> list[str]:
+    """SQLite's ``quick_check`` and, if it passes, :func:`_blob_problems`: up to ``max_problems``
+    problems, none for a sound database. Only reads. (``integrity_check`` found nothing more on 1800
+    damaged copies; it adds index checks that cost as much again.)"""
+    p = Path(path)
+    conn = _connect_ro(p)
+    try:
+        rows = [r[0] for r in conn.execute(f"PRAGMA quick_check({int(max_problems)})")]
+        # A row may hold several lines, headed "*** in database main ***".
+        problems = [] if rows == ["ok"] else [
+            ln for r in rows for ln in str(r).splitlines() if not ln.startswith("***")]
+        if not problems:
+            problems = list(itertools.islice(_blob_problems(conn), max_problems))
+    except sqlite3.DatabaseError as exc:
+        if _is_lock(exc):
+            raise _locked(p, 10.0) from exc
+        problems = [f"SQLite cannot read it: {exc}"]
+    finally:
+        conn.close()
+    return problems
+
+
+def _damaged_message(p: Path, problems: list[str]) -> str:
+    backup = p.with_name(p.name + BACKUP_SUFFIX)
+    restore = (f"restore the backup colmap-hartley made before its first write (cp '{backup}' '{p}')"
+               if backup.exists() else "restore it from a backup of yours")
+    more = f" and {len(problems) - 1} more" if len(problems) > 1 else ""
+    return (f"database {p} is damaged ({problems[0]}{more}); {_UNCHANGED}. To recover: {restore}, or let COLMAP "
+            f"make a new one from the images (colmap-hartley init --db NEW.db --image_path IMAGES, or colmap "
+            f"feature_extractor and exhaustive_matcher --database_path NEW.db); sqlite3 '{p}' .recover "
+            "salvages what is still readable")
+
+
+def require_intact(path: str | os.PathLike[str]) -> None:
+    """:func:`check_integrity`, or :class:`DatabaseDamaged` saying how to recover; the file is only read."""
+    p = Path(path)
+    t0 = time.perf_counter()
+    problems = check_integrity(p)
+    if problems:
+        raise DatabaseDamaged(_damaged_message(p, problems))
+    logger.info("database %s: quick_check and blob checks passed (%.2f s)", p, time.perf_counter() - t0)
+
+
+# --------------------------------------------------------------------------------------------
+# COLMAP's own calls on the database
+
+_FLOCKS: dict[tuple[int, int], int] = {}
+_FLOCKS_GUARD = threading.Lock()
+
+
+@contextmanager
+def exclusive_use(path: str | os.PathLike[str], timeout: float, poll: float = 0.2) -> Iterator[float]:
+    """One colmap-hartley process at a time on a database (``flock`` on its file), yielding the seconds
+    waited; :class:`DatabaseLocked` after ``timeout``.
+
+    For the stages in which COLMAP's own threads write (import, extraction, matching): a lock they
+    meet there aborts the process, and two runs creating one database aborted the second (SIGABRT).
+    ``flock`` and SQLite's ``fcntl`` locks are independent on Linux and macOS. The descriptor stays
+    open for the life of the process: closing any descriptor of a file drops every ``fcntl`` lock the
+    process holds on it, SQLite's included.
+    """
+    p = Path(path)
+    st = p.stat()
+    with _FLOCKS_GUARD:
+        fd = _FLOCKS.get((st.st_dev, st.st_ino))
+        if fd is None:
+            fd = _FLOCKS[(st.st_dev, st.st_ino)] = os.open(p, os.O_RDONLY)
+    t0 = time.monotonic()
+    told = False
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            waited = time.monotonic() - t0
+            if waited >= timeout:
+                raise DatabaseLocked(
+                    f"database {p} is in use by another colmap-hartley run (extracting or matching; waited "
+                    f"{timeout:g} s): run again when it has finished, or wait longer with --lock_timeout SECONDS; "
+                    f"{_RESUME}") from None
+            if not told and waited > 1.0:
+                logger.warning("waiting for another colmap-hartley run on %s (up to %g s)", p, timeout)
+                told = True
+            time.sleep(poll)
+    try:
+        yield time.monotonic() - t0
+    finally:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+
+
+_OPEN_FAILED = "No registered database factory succeeded"
+T = TypeVar("T")
+
+
+def call_colmap(fn: Callable[[], T], path: str | os.PathLike[str], *, timeout: float, attempts: int = 5) -> T:
+    """``fn()``, a pycolmap call on the database ``path``; when COLMAP could not open the database
+    (it has no busy timeout: another program's lock makes it fail at once), wait for the lock
+    (:func:`wait_for_write_access`, within ``timeout`` in all) and call again.
+
+    For pycolmap's calls that are safe to repeat after a failed open (import, extraction and matching
+    skip what is done; readers and mappers start over). A lasting lock is :class:`DatabaseLocked`; a
+    failure to open without a lock (disk full, read-only) :class:`DatabaseWriteFailed`.
+    """
+    p = Path(path)
+    deadline = time.monotonic() + timeout
+    for attempt in range(attempts):
+        try:
+            return fn()
+        except RuntimeError as exc:
+            if _OPEN_FAILED not in str(exc):
+                raise
+            try:
+                waited = wait_for_write_access(p, max(0.0, deadline - time.monotonic()))
+            except DatabaseLocked:
+                raise _locked(p, timeout, _RESUME) from None
+            logger.info("COLMAP could not open %s (attempt %d); free again after %.2f s: retrying",
+                        p, attempt + 1, waited)
+            if time.monotonic() > deadline:
+                break
+    raise DatabaseWriteFailed(f"could not write database {p}: COLMAP could not open it for writing: "
+                              f"{_no_room(p.parent)}; {_RESUME}", p)
 
 
 # --------------------------------------------------------------------------------------------
@@ -360,6 +790,29 @@ def read_images(db_path: str | os.PathLike[str]) -> dict[str, ImageRecord]:
             has_prior_focal_length=bool(prior),
         )
     return out
+
+
+def image_cameras(db_path: str | os.PathLike[str]) -> dict[str, int]:
+    """name -> camera id of the images in the database; none when there is no file yet."""
+    p = Path(db_path)
+    if not p.exists():
+        return {}
+    conn = _connect_ro(p)
+    try:
+        return dict(conn.execute("SELECT name, camera_id FROM images"))
+    finally:
+        conn.close()
+
+
+def names_with_features(db_path: str | os.PathLike[str]) -> set[str]:
+    """Names of the images that have keypoints (rows > 0) and descriptors."""
+    conn = _connect_ro(Path(db_path))
+    try:
+        rows = conn.execute("SELECT images.name FROM images JOIN keypoints USING (image_id) "
+                            "JOIN descriptors USING (image_id) WHERE keypoints.rows > 0").fetchall()
+    finally:
+        conn.close()
+    return {r[0] for r in rows}
 
 
 def read_keypoints(db_path: str | os.PathLike[str], names: Iterable[str]) -> dict[str, np.ndarray]:
@@ -484,21 +937,26 @@ def _encode_params(model: str, params: np.ndarray, focal: float) -> bytes:
 @contextmanager
 def _write_transaction(p: Path, timeout: float):
     """One write transaction: ``BEGIN IMMEDIATE`` (the write lock now, not at the first UPDATE),
-    ``COMMIT`` at the end, ``ROLLBACK`` on any exception including KeyboardInterrupt."""
-    # isolation_level=None: no implicit transactions; we issue BEGIN/COMMIT/ROLLBACK ourselves.
-    conn = sqlite3.connect(p, timeout=timeout, isolation_level=None)
+    ``COMMIT`` at the end, ``ROLLBACK`` on any exception including KeyboardInterrupt. A lock held
+    beyond ``timeout`` is :class:`DatabaseLocked`, a full disk or a read-only file
+    :class:`DatabaseWriteFailed`; either way the database is as it was."""
+    if not _writable(p):
+        raise DatabaseWriteFailed(f"could not write database {p}: read-only file or folder; {_UNCHANGED}", p)
+    conn = _connect(p, "rw", timeout)
     try:
         try:
             conn.execute("BEGIN IMMEDIATE")
-        except sqlite3.OperationalError as exc:
-            raise DatabaseError(
-                f"cannot lock database {p} for writing: {exc} (close COLMAP/other writers and retry)"
-            ) from exc
-        try:
             yield conn
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
+            conn.execute("COMMIT")  # in rollback-journal mode a reader makes this, not BEGIN, wait and fail
+        except BaseException as exc:
+            if conn.in_transaction:
+                with contextlib.suppress(sqlite3.Error):
+                    conn.execute("ROLLBACK")
+            if isinstance(exc, sqlite3.OperationalError):
+                if _is_lock(exc):
+                    raise _locked(p, timeout) from exc
+                raise DatabaseWriteFailed(f"could not write database {p}: {_sqlite_reason(exc)}; {_UNCHANGED}",
+                                          p) from exc
             raise
     finally:
         conn.close()

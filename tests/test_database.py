@@ -325,7 +325,7 @@ def test_write_waits_for_and_reports_a_locked_database(syn_db: Path) -> None:
     other = sqlite3.connect(syn_db, isolation_level=None)
     other.execute("BEGIN IMMEDIATE")
     try:
-        with pytest.raises(DatabaseError, match="cannot lock"):
+        with pytest.raises(DatabaseError, match=r"is locked by another program \(waited 0.2 s\)"):
             dbm.write_focal_lengths(syn_db, {1: 555.0}, set_prior=False, timeout=0.2)
     finally:
         other.execute("ROLLBACK")
