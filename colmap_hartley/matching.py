@@ -4,14 +4,22 @@ Verified against pycolmap 4.2.1: the ``match_*`` functions skip pairs that alrea
 run geometric verification (``TwoViewGeometryOptions``) on the new ones; a pair of two cameras that
 both have ``has_prior_focal_length`` is verified as CALIBRATED (E), otherwise UNCALIBRATED (F).
 Vocabulary-tree matching needs a tree file (there is no network to download one).
+
+Progress: pycolmap's matchers report none, and text pair lists (``match_image_pairs``) are split on
+spaces by COLMAP, so that a name like "Bild Nr 3.jpg" never matched. Instead ONE matcher call runs in a
+worker thread (the matchers release the GIL) while this thread counts the matched pairs every quarter
+second through a ``pycolmap.Database`` opened before the worker starts: pycolmap links its own SQLite,
+and a reader through Python's ``sqlite3`` in the same process made COLMAP's writer fail ("database is
+locked") and abort. Ctrl-C cancels the call through ``pycolmap.CancellationToken``, which COLMAP checks
+between blocks of 50 images; after ``stop_grace`` seconds the worker is left to the process's exit
+(each COLMAP write is its own transaction: the database stays sound, as under SIGKILL).
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import sqlite3
-import tempfile
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -19,6 +27,7 @@ from pathlib import Path
 
 import pycolmap
 
+from colmap_hartley import database
 from colmap_hartley.validation import check_fields
 
 logger = logging.getLogger(__name__)
@@ -50,14 +59,6 @@ class MatchingOptions:
                                      "verification_min_inliers", "verification_max_error"))
 
 
-def _image_names(db_path: Path) -> list[str]:
-    conn = sqlite3.connect(f"{db_path.resolve().as_uri()}?mode=ro", uri=True)
-    try:
-        return sorted(r[0] for r in conn.execute("SELECT name FROM images"))
-    finally:
-        conn.close()
-
-
 def resolve_strategy(options: MatchingOptions, num_images: int) -> Strategy:
     """The strategy "auto" stands for with this many images."""
     if options.strategy is not Strategy.AUTO:
@@ -71,25 +72,73 @@ def resolve_strategy(options: MatchingOptions, num_images: int) -> Strategy:
     return Strategy.SEQUENTIAL
 
 
+def run_polled(call: Callable[[pycolmap.CancellationToken], None], db_path: Path, *, total: int | None,
+               on_progress: Callable[[int, int | None], None] | None, interval: float = 0.25,
+               stop_grace: float = 3.0) -> None:
+    """``call(token)``, a pycolmap matcher on `db_path`, in a worker thread; this thread reports
+    ``on_progress(matched pairs, total)`` while it runs, and cancels it on Ctrl-C (see the module)."""
+    token = pycolmap.CancellationToken()
+    poller = pycolmap.Database.open(str(db_path)) if on_progress is not None else None
+    done = threading.Event()
+    failure: list[BaseException] = []
+
+    def work():
+        try:
+            call(token)
+        except BaseException as exc:  # handed to the calling thread
+            failure.append(exc)
+        finally:
+            done.set()
+
+    last = None
+
+    def report():
+        nonlocal last
+        try:
+            n = poller.num_matched_image_pairs()
+        except RuntimeError:  # a busy moment: the next tick
+            return
+        if n != last:
+            on_progress(n, total)
+            last = n
+
+    worker = threading.Thread(target=work, name="colmap-matching", daemon=True)
+    try:
+        worker.start()
+        while not done.wait(interval):
+            if poller is not None:
+                report()
+    except KeyboardInterrupt:
+        token.cancel()
+        if not done.wait(stop_grace):
+            poller = None  # COLMAP still works: keep the connection (closing it would drop the process's locks)
+        raise
+    finally:
+        if poller is not None and done.is_set():
+            report()
+            poller.close()
+    if failure:
+        raise failure[0]
+
+
 def match(
     db_path: str | os.PathLike[str],
     options: MatchingOptions,
     *,
     num_threads: int,
     seed: int,
-    on_progress: Callable[[int, int], None] | None = None,
-    chunks: int = 10,
-    min_chunk_pairs: int = 150,
+    on_progress: Callable[[int, int | None], None] | None = None,
+    lock_timeout: float = 30.0,
 ) -> Strategy:
     """Match and geometrically verify the pairs that have no matches yet; return the strategy used.
 
-    With ``on_progress(done, total)`` exhaustive matching goes to COLMAP as ``chunks`` lists of image
-    pairs (the same pairs, matched and verified the same way; pycolmap's matchers report no
-    progress of their own); each call costs about 0.2 s of set-up, so a chunk holds at least
-    ``min_chunk_pairs`` pairs (docs/measurements.md). The caller has checked the database.
+    ``on_progress(done, total)`` follows the matched pairs while the one matcher call runs (see the
+    module); ``total`` is None where the pairs are not known beforehand (sequential, vocabulary tree).
+    The call runs under :func:`database.exclusive_use` and :func:`database.call_colmap` (waiting up to
+    ``lock_timeout`` seconds for another run or program). The caller has checked the database.
     """
     db_path = Path(db_path)
-    names = _image_names(db_path)
+    names = sorted(database.image_cameras(db_path))
     strategy = resolve_strategy(options, len(names))
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = num_threads
@@ -102,31 +151,31 @@ def match(
     pycolmap.set_random_seed(int(seed))
     common = dict(matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu)
     logger.info("matching %d images (%s)", len(names), strategy)
-    if strategy is Strategy.EXHAUSTIVE and on_progress is not None:
-        pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
-        step = max(min_chunk_pairs, -(-len(pairs) // chunks))
-        with tempfile.TemporaryDirectory() as tmp:
-            for lo in range(0, len(pairs), step):
-                listing = Path(tmp) / f"pairs{lo}.txt"
-                listing.write_text("".join(f"{a} {b}\n" for a, b in pairs[lo:lo + step]))
-                pairing = pycolmap.ImportedPairingOptions()
-                pairing.match_list_path = str(listing)
-                pycolmap.match_image_pairs(str(db_path), pairing_options=pairing, **common)
-                on_progress(min(lo + step, len(pairs)), len(pairs))
-    elif strategy is Strategy.EXHAUSTIVE:
-        pycolmap.match_exhaustive(str(db_path), **common)
+    total = None
+    if strategy is Strategy.EXHAUSTIVE:
+        total = len(names) * (len(names) - 1) // 2
+
+        def call(token):
+            pycolmap.match_exhaustive(str(db_path), cancellation_token=token, **common)
     elif strategy is Strategy.SEQUENTIAL:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = options.sequential_overlap
         pairing.quadratic_overlap = True
         pairing.loop_detection = False  # needs a vocabulary tree
         pairing.num_threads = num_threads
-        pycolmap.match_sequential(str(db_path), pairing_options=pairing, **common)
+
+        def call(token):
+            pycolmap.match_sequential(str(db_path), pairing_options=pairing, cancellation_token=token, **common)
     else:
         if not Path(options.vocab_tree_path).is_file():
             raise FileNotFoundError(f"vocabulary tree file not found: {options.vocab_tree_path!r}")
         pairing = pycolmap.VocabTreePairingOptions()
         pairing.vocab_tree_path = str(options.vocab_tree_path)
         pairing.num_threads = num_threads
-        pycolmap.match_vocabtree(str(db_path), pairing_options=pairing, **common)
+
+        def call(token):
+            pycolmap.match_vocabtree(str(db_path), pairing_options=pairing, cancellation_token=token, **common)
+    with database.exclusive_use(db_path, lock_timeout):
+        database.call_colmap(lambda: run_polled(call, db_path, total=total, on_progress=on_progress), db_path,
+                             timeout=lock_timeout)
     return strategy
