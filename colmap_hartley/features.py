@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import logging
 import os
-import sqlite3
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -31,6 +30,7 @@ from typing import Literal
 
 import pycolmap
 
+from colmap_hartley import database
 from colmap_hartley.validation import OptionError, check_fields
 
 logger = logging.getLogger(__name__)
@@ -184,17 +184,6 @@ def _usable_files(image_path: Path, names: Iterable[str]) -> tuple[list[str], li
     return good, skipped
 
 
-def _database_images(db_path: Path) -> dict[str, int]:
-    """name -> camera id of the images already in the database (none if there is no file)."""
-    if not db_path.exists():
-        return {}
-    conn = sqlite3.connect(f"{db_path.resolve().as_uri()}?mode=ro", uri=True)
-    try:
-        return dict(conn.execute("SELECT name, camera_id FROM images"))
-    finally:
-        conn.close()
-
-
 def _reader_options(options: FeatureOptions, cameras: set[int]) -> pycolmap.ImageReaderOptions:
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = options.camera_model
@@ -213,6 +202,7 @@ def extract(
     image_names: Iterable[str] | None = None,
     on_progress: Callable[[int, int], None] | None = None,
     batch_size: int = 4,
+    lock_timeout: float = 30.0,
 ) -> Extraction:
     """Import missing images and extract SIFT (CPU) for images that have no keypoints yet.
 
@@ -223,18 +213,46 @@ def extract(
     if it does not exist; the caller has checked an existing one. ``on_progress(done, total)`` is
     called after every ``batch_size`` images (pycolmap's extractor reports no progress of its own,
     so the images go to it in batches when a callback is given).
+
+    COLMAP's calls run under :func:`database.exclusive_use` (a second colmap-hartley run on the
+    database waits up to ``lock_timeout`` seconds instead of colliding with this one's writing threads)
+    and :func:`database.call_colmap` (another program's short lock is waited for).
     """
     db_path, image_path = Path(db_path), Path(image_path)
     first_octave, max_num_features = resolve_features(image_path, options)
     result = Extraction(first_octave, max_num_features)
     names = list_images(image_path) if image_names is None else sorted(set(image_names))
     good, result.skipped = _usable_files(image_path, names)
-    in_db = _database_images(db_path)
-    done = _names_with_features(db_path) if in_db else set()
+    database.create_database(db_path)  # whole, or not at all
+    # What is still to do is decided inside the lock: a run that waited for another finds it done.
+    with database.exclusive_use(db_path, lock_timeout):
+        todo = _extract_missing(db_path, image_path, options, good, first_octave, max_num_features,
+                                num_threads=num_threads, on_progress=on_progress, batch_size=batch_size,
+                                lock_timeout=lock_timeout)
+    done = database.names_with_features(db_path)
+    for name in todo:
+        if name in done:
+            result.extracted.append(name)
+        else:
+            logger.warning("skipping %s: COLMAP could not read it or extract features (see its log)", name)
+            result.skipped.append(name)
+    result.skipped.sort()
+    return result
+
+
+def _extract_missing(db_path: Path, image_path: Path, options: FeatureOptions, good: list[str], first_octave: int,
+                     max_num_features: int, *, num_threads: int, on_progress: Callable[[int, int], None] | None,
+                     batch_size: int, lock_timeout: float) -> list[str]:
+    """Import and extract the images of `good` that have no features yet; returns them."""
+    in_db = database.image_cameras(db_path)
+    done = database.names_with_features(db_path) if in_db else set()
     todo = [n for n in good if n not in done]
     if not todo:
         logger.info("features: all %d images already extracted", len(good))
-        return result
+        return todo
+
+    def colmap(call):
+        return database.call_colmap(call, db_path, timeout=lock_timeout)
 
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = num_threads
@@ -248,38 +266,15 @@ def extract(
     # finished first (they did: results changed from run to run with two threads).
     new = [n for n in todo if n not in in_db]
     if new:
-        if not db_path.exists():
-            pycolmap.Database.open(str(db_path)).close()
-        pycolmap.import_images(str(db_path), str(image_path), mode, image_names=new,
-                               options=_reader_options(options, set(in_db.values())))
+        reader = _reader_options(options, set(in_db.values()))
+        colmap(lambda: pycolmap.import_images(str(db_path), str(image_path), mode, image_names=new, options=reader))
     batches = [todo] if on_progress is None else [todo[i:i + batch_size] for i in range(0, len(todo), batch_size)]
-    cameras = set(_database_images(db_path).values())
+    reader = _reader_options(options, set(database.image_cameras(db_path).values()))
     for k, names_k in enumerate(batches):
-        pycolmap.extract_features(str(db_path), str(image_path), image_names=names_k, camera_mode=mode,
-                                  reader_options=_reader_options(options, cameras),
-                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+        colmap(lambda names_k=names_k: pycolmap.extract_features(
+            str(db_path), str(image_path), image_names=names_k, camera_mode=mode, reader_options=reader,
+            extraction_options=extraction, device=pycolmap.Device.cpu))
         if on_progress is not None:
             on_progress(sum(len(b) for b in batches[:k + 1]), len(todo))
-    done = _names_with_features(db_path)
-    for name in todo:
-        if name in done:
-            result.extracted.append(name)
-        else:
-            logger.warning("skipping %s: COLMAP could not read it or extract features (see its log)", name)
-            result.skipped.append(name)
-    result.skipped.sort()
-    return result
-
-
-def _names_with_features(db_path: Path) -> set[str]:
-    """Names of images that have both keypoints and descriptors (rows > 0)."""
-    conn = sqlite3.connect(f"{db_path.resolve().as_uri()}?mode=ro", uri=True)
-    try:
-        rows = conn.execute(
-            "SELECT images.name FROM images JOIN keypoints USING (image_id) "
-            "JOIN descriptors USING (image_id) WHERE keypoints.rows > 0"
-        ).fetchall()
-    finally:
-        conn.close()
-    return {r[0] for r in rows}
+    return todo
 

@@ -21,6 +21,12 @@ Verified against pycolmap 4.2.1:
   writes ONLY model 0, directly into ``output_path`` (without ``input_path`` it writes
   ``output_path/<i>``). Its ``next_image_callback`` takes no arguments and runs on the
   mapper thread (keep it short). Ctrl-C is checked about once a second inside that callback.
+* ``Reconstruction.write`` ignores write errors: on a full disk it returns normally, leaving files
+  cut off (reading them back raised IndexError or hung). Every model written here, by us or by
+  COLMAP's mappers, is therefore checked against the sizes its binary format implies
+  (:func:`model_file_sizes`); ours are written into a temporary folder renamed into place.
+* Every pycolmap call that opens the database goes through :func:`database.call_colmap`: COLMAP has no
+  busy timeout, so a lock of another program would fail it at once.
 * ``pycolmap.global_mapping`` (GLOMAP inside COLMAP) starts from the intrinsics in the
   database and does NOT calibrate them itself; it logs a warning when fewer than 50 % of the
   cameras have ``has_prior_focal_length``, and it filters observations of prior-focal cameras
@@ -47,7 +53,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from colmap_hartley.database import DatabaseError, ImageRecord, read_images, read_keypoints
+from colmap_hartley import files
+from colmap_hartley.database import DatabaseError, ImageRecord, call_colmap, read_images, read_keypoints
 from colmap_hartley.validation import check_fields
 
 logger = logging.getLogger(__name__)
@@ -61,6 +68,7 @@ __all__ = [
     "continue_incremental",
     "global_mapping",
     "incremental_options",
+    "model_file_sizes",
     "run_mapping",
     "write_reconstruction",
 ]
@@ -138,6 +146,7 @@ def build_two_view_reconstruction(
     max_point_error: float = 4.0,
     images: Mapping[str, ImageRecord] | None = None,
     keypoints: Mapping[str, np.ndarray] | None = None,
+    lock_timeout: float = 30.0,
 ) -> pycolmap.Reconstruction:
     """A two-image COLMAP model in the camera-1 frame, bundle-adjusted.
 
@@ -178,9 +187,12 @@ def build_two_view_reconstruction(
         if len(idx) and (idx.min() < 0 or idx.max() >= len(keypoints[name])):
             raise ValueError(f"keypoint index out of range for {name!r} ({len(keypoints[name])} keypoints)")
 
+    def read_objects():
+        with pycolmap.Database.open(str(db_path)) as db:
+            return [_db_camera_rig_frame(db, records[n].image_id) for n in (name1, name2)]
+
     rec = pycolmap.Reconstruction()
-    with pycolmap.Database.open(str(db_path)) as db:
-        objs = [_db_camera_rig_frame(db, records[n].image_id) for n in (name1, name2)]
+    objs = call_colmap(read_objects, db_path, timeout=lock_timeout)
     poses = [pycolmap.Rigid3d(), cam2_from_cam1]
     for (db_image, camera, rig, frame), focal, pose, name in zip(objs, (focal1, focal2), poses, (name1, name2)):
         if not rec.exists_camera(camera.camera_id):
@@ -258,12 +270,60 @@ def filter_points(rec: pycolmap.Reconstruction, *, max_error: float) -> int:
     return len(bad)
 
 
+def model_file_sizes(rec: pycolmap.Reconstruction) -> dict[str, int]:
+    """The sizes in bytes of the five files ``Reconstruction.write`` writes for ``rec`` (COLMAP 4.2's
+    binary format, reconstruction_io_binary.cc: counts uint64, ids uint32, poses 7 doubles, names
+    NUL-terminated UTF-8; images.bin holds the registered images, frames.bin the frames with a pose)."""
+    rigs = 8
+    for rig in rec.rigs.values():
+        rigs += 8 + (8 if rig.num_sensors() > 0 else 0)
+        rigs += sum(9 + (56 if pose is not None else 0) for pose in rig.non_ref_sensors.values())
+    cameras = 8 + sum(24 + 8 * len(c.params) for c in rec.cameras.values())
+    frames = 8 + sum(68 + 16 * len(f.data_ids) for f in rec.frames.values() if f.has_pose())
+    images = 8 + sum(73 + len(rec.images[i].name.encode("utf-8")) + 24 * rec.images[i].num_points2D()
+                     for i in rec.reg_image_ids())
+    points = 8 + sum(51 + 8 * p.track.length() for p in rec.points3D.values())
+    return {"rigs.bin": rigs, "cameras.bin": cameras, "frames.bin": frames, "images.bin": images,
+            "points3D.bin": points}
+
+
+def _check_model_files(rec: pycolmap.Reconstruction, folder: Path, path: Path) -> None:
+    """WriteFailed unless `folder` holds the whole of `rec`, to be found at `path`."""
+    short = []
+    for name, size in model_file_sizes(rec).items():
+        f = folder / name
+        actual = f.stat().st_size if f.exists() else 0
+        if actual != size:
+            short.append(f"{name} {actual} of {size} bytes")
+    if short:
+        limit = files.size_limit()
+        why = "disk full or quota?" if limit is None else f"disk full, quota or the file size limit ({limit} bytes)?"
+        raise files.WriteFailed(f"could not write the model {path}: COLMAP wrote incomplete files "
+                                f"({', '.join(short)}): {why}", path)
+
+
 def write_reconstruction(rec: pycolmap.Reconstruction, path: str | os.PathLike[str]) -> Path:
-    """Write ``rec`` in COLMAP's binary format to the directory ``path`` (created); return it."""
+    """Write ``rec`` in COLMAP's binary format to the directory ``path``, replacing it; return it.
+
+    Written into a temporary folder and checked (:func:`model_file_sizes`) before it is renamed into
+    place: a failure leaves ``path`` as it was and raises :class:`files.WriteFailed`."""
     p = Path(path)
-    p.mkdir(parents=True, exist_ok=True)
-    rec.write(str(p))
+    sizes = model_file_sizes(rec)
+    files.check_room(p, sum(sizes.values()), largest=max(sizes.values()), what="the model")
+    with files.atomic_dir(p, what="the model") as tmp:
+        rec.write(str(tmp))
+        _check_model_files(rec, tmp, p)
     return p
+
+
+def _check_written(models: Mapping[int, pycolmap.Reconstruction], folder_of: Callable[[int], Path]) -> None:
+    """Models COLMAP's mappers wrote themselves: a cut-off one is removed and is a WriteFailed."""
+    for idx, rec in models.items():
+        try:
+            _check_model_files(rec, folder_of(idx), folder_of(idx))
+        except files.WriteFailed:
+            shutil.rmtree(folder_of(idx), ignore_errors=True)
+            raise
 
 
 def _seed_everything(seed: int | None) -> int:
@@ -324,6 +384,7 @@ def continue_incremental(
     *,
     on_image_registered: Callable[[], None] | None = None,
     overwrite: bool = False,
+    lock_timeout: float = 30.0,
 ) -> dict[int, pycolmap.Reconstruction]:
     """Continue COLMAP's incremental mapper from the model in ``init_dir``; models go to ``output_dir/<i>``.
 
@@ -348,14 +409,15 @@ def continue_incremental(
     _seed_everything(options.random_seed)
     # Continuing from input_path, COLMAP writes only model 0, straight into its output path
     # (no sub-folders); the other models are written here.
-    models = pycolmap.incremental_mapping(
+    models = call_colmap(lambda: pycolmap.incremental_mapping(
         str(db_path),
         str(image_path),
         str(out / "0"),
         options,
         input_path=str(init),
         next_image_callback=on_image_registered,
-    )
+    ), db_path, timeout=lock_timeout)
+    _check_written({i: m for i, m in models.items() if i == 0}, lambda i: out / "0")
     for idx, rec in models.items():
         if idx != 0:
             write_reconstruction(rec, out / str(idx))
@@ -371,14 +433,17 @@ def incremental_from_scratch(
     *,
     options: pycolmap.IncrementalPipelineOptions,
     on_image_registered: Callable[[], None] | None = None,
+    lock_timeout: float = 30.0,
 ) -> dict[int, pycolmap.Reconstruction]:
     """COLMAP's incremental mapper choosing its own seed pair, from the intrinsics in the database;
     models go to ``output_dir/<i>``."""
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     _seed_everything(options.random_seed)
-    models = pycolmap.incremental_mapping(str(db_path), str(image_path), str(out), options,
-                                          next_image_callback=on_image_registered)
+    models = call_colmap(lambda: pycolmap.incremental_mapping(str(db_path), str(image_path), str(out), options,
+                                                              next_image_callback=on_image_registered),
+                         db_path, timeout=lock_timeout)
+    _check_written(models, lambda i: out / str(i))
     for idx, rec in models.items():
         logger.info("incremental model %d (COLMAP's own seed): %d images registered, %d points",
                     idx, rec.num_reg_images(), rec.num_points3D())
@@ -394,6 +459,7 @@ def global_mapping(
     num_threads: int,
     seed: int | None,
     image_names: Iterable[str] = (),
+    lock_timeout: float = 30.0,
 ) -> dict[int, pycolmap.Reconstruction]:
     """COLMAP 4.2.1's global mapper (GLOMAP) from the intrinsics currently in the database.
 
@@ -419,7 +485,9 @@ def global_mapping(
     if options is not None:
         o.mapper.bundle_adjustment.refine_focal_length = options.refine_focal_length
         o.min_model_size = options.min_model_size
-    models = pycolmap.global_mapping(str(db_path), str(image_path), str(out), o)
+    models = call_colmap(lambda: pycolmap.global_mapping(str(db_path), str(image_path), str(out), o), db_path,
+                         timeout=lock_timeout)
+    _check_written(models, lambda i: out / str(i))
     for idx, rec in models.items():
         logger.info("global model %d: %d/%d images registered, %d points",
                     idx, rec.num_reg_images(), rec.num_images(), rec.num_points3D())
@@ -448,7 +516,7 @@ def _quality(models: Mapping[int, pycolmap.Reconstruction]) -> tuple:
 
 def run_mapping(db_path: Path, image_dir: Path, output: Path, init_rec: pycolmap.Reconstruction | None,
                 images: Mapping[str, ImageRecord], options: MappingOptions, *, num_threads: int, seed: int,
-                progress: bool = False) -> MappingResult:
+                progress: bool = False, lock_timeout: float = 30.0) -> MappingResult:
     """The mapping stage: continue from the two-view model (OUTPUT/init) into OUTPUT/sparse/<i>.
 
     With two images the two-view model is the reconstruction (COLMAP itself gives none there).
@@ -461,7 +529,8 @@ def run_mapping(db_path: Path, image_dir: Path, output: Path, init_rec: pycolmap
         write_reconstruction(init_rec, sparse / "0")
         return MappingResult({0: init_rec}, [("two-view model", init_rec.num_reg_images())])
     if options.mapper is Mapper.GLOBAL:
-        models = global_mapping(db_path, image_dir, sparse, options, num_threads=num_threads, seed=seed)
+        models = global_mapping(db_path, image_dir, sparse, options, num_threads=num_threads, seed=seed,
+                                lock_timeout=lock_timeout)
         return MappingResult(models, [("global mapper", _quality(models)[0])])
     constant = sorted({r.camera_id for r in images.values() if r.has_prior_focal_length})
 
@@ -473,9 +542,10 @@ def run_mapping(db_path: Path, image_dir: Path, output: Path, init_rec: pycolmap
         try:
             if own_seed:
                 return continue_incremental(db_path, image_dir, output / "init", out, inc,
-                                            on_image_registered=lambda: bar.update(1), overwrite=True)
+                                            on_image_registered=lambda: bar.update(1), overwrite=True,
+                                            lock_timeout=lock_timeout)
             return incremental_from_scratch(db_path, image_dir, out, options=inc,
-                                            on_image_registered=lambda: bar.update(1))
+                                            on_image_registered=lambda: bar.update(1), lock_timeout=lock_timeout)
         finally:
             bar.close()
 
