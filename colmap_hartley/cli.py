@@ -37,9 +37,11 @@ Examples:
   colmap-hartley init --demo                               built-in scene, no data needed
   colmap-hartley init --db project.db --image_path images  extract, match, calibrate, map
   colmap-hartley init --db project.db --config configs/few-images.toml
+A database another program holds is waited for (--lock_timeout), a damaged one refused untouched;
+a file that cannot be written (disk full, read-only folder) is one line of error, nothing partial.
 Exit status: 0 a model was written (a focal length the images could not give is a warning and a
-report field; --require_focal makes it exit status 2); 1 bad input or nothing reconstructed;
-130 interrupted (SIGINT or SIGTERM)."""
+report field; --require_focal makes it exit status 2); 1 bad input, a locked, damaged or unwritable
+database or output, or nothing reconstructed; 130 interrupted (SIGINT or SIGTERM)."""
 
 CALIBRATE_EPILOG = """\
 Runs the stages of init up to the calibration (extraction and matching where missing, robust F,
@@ -86,6 +88,9 @@ def _add_common(p: argparse.ArgumentParser, *, demo: bool) -> None:
                      help="cameras made when importing images: one per image (default) or one shared")
     opt.add_argument("--num_threads", type=int, help="threads for COLMAP (default 2)")
     opt.add_argument("--seed", type=int, help="random seed (default 0: runs are repeatable)")
+    opt.add_argument("--lock_timeout", type=float, metavar="SECONDS",
+                     help="how long to wait for a database another program holds (COLMAP's GUI, another run) "
+                          "before giving up with nothing written (default 30)")
     if demo:
         opt.add_argument("--no_render", action="store_true", help="skip the PNG rendering")
     opt.add_argument("--require_focal", action="store_true",
@@ -131,6 +136,8 @@ def _overrides(args) -> dict:
         o["num_threads"] = args.num_threads
     if args.seed is not None:
         o["seed"] = args.seed
+    if args.lock_timeout is not None:
+        o["lock_timeout"] = args.lock_timeout
     if getattr(args, "no_render", False):
         o.setdefault("export", {})["render"] = False
     return o
@@ -217,6 +224,9 @@ def _configure_logging(verbose: bool, quiet: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _raise_interrupt)  # the same clean stop as Ctrl-C
+    for stream in (sys.stdout, sys.stderr):  # image names a terminal's encoding cannot show
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
     verbose = False
     try:
         args = _build_parser().parse_args(argv)
@@ -225,13 +235,15 @@ def main(argv: list[str] | None = None) -> int:
         # Again: importing pycolmap installs glog's handler, which would abort the process instead.
         signal.signal(signal.SIGTERM, _raise_interrupt)
         from colmap_hartley.database import DatabaseError
+        from colmap_hartley.files import WriteFailed
         from colmap_hartley.mapping import MappingError
         from colmap_hartley.options import ConfigError
         from colmap_hartley.pipeline import InitError
 
         try:
             return {"init": run_init, "calibrate": run_calibrate}[args.command](args)
-        except (InitError, DatabaseError, ConfigError, MappingError, FileNotFoundError, PermissionError) as exc:
+        # OSError: a file the code does not write through `files` (or reads), still one line.
+        except (InitError, DatabaseError, WriteFailed, ConfigError, MappingError, OSError) as exc:
             if verbose:
                 raise
             print(f"colmap-hartley: error: {exc}", file=sys.stderr)

@@ -1,7 +1,8 @@
 """Options of `colmap-hartley init`, and presets read from TOML files (configs/).
 
 Each stage module owns its options (a kw_only dataclass, checked in ``__post_init__``); the
-top-level `InitOptions` only nests them and holds the one seed and thread count every stage uses.
+top-level `InitOptions` only nests them and holds what every stage uses: the one seed, the thread
+count and how long to wait for a locked database.
 A preset is a TOML file whose tables are the option groups ([features], [matching], ...); a key
 that is not an option, or a value an option does not take, is an error naming the file and key.
 """
@@ -37,9 +38,13 @@ class InitOptions:
     export: ExportOptions = field(default_factory=ExportOptions)
     num_threads: int = 2  # for COLMAP's extraction, matching and mapping
     seed: int = 0  # every random choice (RANSAC, bootstrap, COLMAP): runs are repeatable
+    # Seconds to wait for a database another program holds (COLMAP's GUI, another tool or run) before
+    # refusing with nothing written. A tool at work holds it for milliseconds and another run's
+    # extraction or matching of a small set for seconds; a lock held this long will not go soon.
+    lock_timeout: float = 30.0
 
     def __post_init__(self):
-        check_fields(self, positive=("num_threads",), non_negative=("seed",))
+        check_fields(self, positive=("num_threads",), non_negative=("seed", "lock_timeout"))
 
 
 class ConfigError(ValueError):

@@ -1,7 +1,8 @@
 """`colmap-hartley init`: from a COLMAP database (or a folder of images) to a full reconstruction.
 
 `init` is a short sequence of timed stages, each a function of typed inputs (timings in the report):
-  prepare   the database checked and backed up, the output folder claimed;
+  prepare   the output folder and the database checked (lock, integrity) before anything is
+            written, then the database backed up and the output folder claimed;
   extract   SIFT for images that have none (`features`);
   match     matching and verification of pairs not matched yet (`matching`);
   read      the database read once into a snapshot (`database.Snapshot`);
@@ -29,7 +30,7 @@ from pathlib import Path
 import pycolmap
 from tqdm import tqdm
 
-from colmap_hartley import calibration, database, features, initial_pair, mapping, matching, pairs
+from colmap_hartley import calibration, database, features, files, initial_pair, mapping, matching, pairs
 from colmap_hartley.options import InitOptions, as_dict
 from colmap_hartley.report import REPORT_NAME, Report, build_report
 
@@ -86,8 +87,9 @@ def _progress(desc: str, unit: str, enabled: bool):
 # ------------------------------------------------------------------------------------------ stages
 
 
-def prepare_output(output: Path, overwrite: bool) -> None:
-    """Refuse to write into a folder with content that is not an earlier (or interrupted) run's."""
+def check_output(output: Path, overwrite: bool) -> None:
+    """Refuse a folder with content that is not an earlier (or interrupted) run's, or that cannot be
+    written; writes nothing."""
     if output.exists() and not output.is_dir():
         raise InitError(f"output {output} exists and is not a folder")
     if output.exists() and any(output.iterdir()):
@@ -95,37 +97,56 @@ def prepare_output(output: Path, overwrite: bool) -> None:
         if not (ours or overwrite):
             raise InitError(f"output folder {output} is not empty and holds no earlier colmap-hartley run; "
                             "choose another --output or pass --overwrite")
+    files.check_writable(output, what="the output folder")
+
+
+def prepare_output(output: Path, overwrite: bool) -> None:
+    """Claim the output folder (:func:`check_output`): an earlier run's models and dead runs'
+    temporaries are removed, the folder made and marked."""
+    check_output(output, overwrite)
+    if output.is_dir():
         for child in output.iterdir():  # only what a run writes
             if child.is_dir() and (child.name in ("init", "sparse") or child.name.startswith("sparse-try")):
                 shutil.rmtree(child)
-    output.mkdir(parents=True, exist_ok=True)
-    (output / MARKER_NAME).write_text("written by colmap-hartley init; its outputs here may be replaced\n")
+        files.remove_stale_temporaries(output)
+    files.make_dirs(output, what="the output folder")
+    files.write_text(output / MARKER_NAME, "written by colmap-hartley init; its outputs here may be replaced\n",
+                     what="the output marker")
 
 
-def prepare_database(db_path: Path, image_path: Path | None) -> Path | None:
+def prepare_database(db_path: Path, image_path: Path | None, lock_timeout: float = 30.0) -> Path | None:
     """Check the database (or that it can be created from `image_path`) and back it up. Returns the
-    backup, None for a database that does not exist yet."""
+    backup, None for a database that does not exist yet.
+
+    Before the first write and before COLMAP is handed the file: another program's lock is waited for
+    (up to `lock_timeout` seconds, writing nothing) and a damaged file is refused untouched."""
+    if image_path is not None:
+        if not image_path.is_dir():
+            raise InitError(f"image folder {image_path} does not exist")
+        if not features.list_images(image_path):
+            raise InitError(f"no images in {image_path} (looked for JPEG, PNG, TIFF ... files)")
     backup = None
     if db_path.exists():
-        database.check_database(db_path)
+        database.check_database(db_path, timeout=lock_timeout)
+        waited = database.wait_for_write_access(db_path, lock_timeout)
+        if waited > 0.5:
+            logger.info("waited %.1f s for another program's lock on %s", waited, db_path)
+        database.require_intact(db_path)
         backup = database.backup_database(db_path, check=False)
         logger.info("backup of the database: %s", backup)
     elif image_path is None:
         raise InitError(f"database {db_path} does not exist; pass --image_path to create it from images")
     elif not db_path.parent.is_dir():
         raise InitError(f"the folder of {db_path} does not exist")
-    if image_path is not None:
-        if not image_path.is_dir():
-            raise InitError(f"image folder {image_path} does not exist")
-        if not features.list_images(image_path):
-            raise InitError(f"no images in {image_path} (looked for JPEG, PNG, TIFF ... files)")
+    else:
+        files.check_writable(db_path.parent, what="the database's folder")
     return backup
 
 
 def extract(db_path: Path, image_path: Path, options: InitOptions, progress: bool) -> features.Extraction:
     with _progress("features", "image", progress) as advance:
         result = features.extract(db_path, image_path, options.features, num_threads=options.num_threads,
-                                  on_progress=advance)
+                                  on_progress=advance, lock_timeout=options.lock_timeout)
     for name in result.skipped:
         logger.warning("skipped unreadable image %s", name)
     return result
@@ -134,7 +155,7 @@ def extract(db_path: Path, image_path: Path, options: InitOptions, progress: boo
 def match(db_path: Path, options: InitOptions, progress: bool) -> matching.Strategy:
     with _progress("matching", "pair", progress) as advance:
         return matching.match(db_path, options.matching, num_threads=options.num_threads, seed=options.seed,
-                              on_progress=advance)
+                              on_progress=advance, lock_timeout=options.lock_timeout)
 
 
 def read(db_path: Path, options: InitOptions) -> database.Snapshot:
@@ -212,11 +233,12 @@ def choose_seed(geometries: list[pairs.PairGeometry], calib: calibration.Calibra
     return choice
 
 
-def write_calibration(db_path: Path, calib: calibration.Calibration) -> dict[str, database.ImageRecord]:
+def write_calibration(db_path: Path, calib: calibration.Calibration,
+                      options: InitOptions) -> dict[str, database.ImageRecord]:
     """Shared cameras and focal lengths into the database, one transaction; the images as they are now."""
     focals = {n: f.focal for n, f in calib.images.items()
               if f.focal is not None and f.status is not calibration.FocalStatus.PRIOR}
-    skipped, images = database.write_calibration(db_path, calib.groups, focals)
+    skipped, images = database.write_calibration(db_path, calib.groups, focals, timeout=options.lock_timeout)
     if skipped:
         logger.info("cameras with a user prior were kept: %s", skipped)
     return images
@@ -242,7 +264,7 @@ def build_seed_model(db_path: Path, snap: database.Snapshot, images: dict[str, d
     rec = mapping.build_two_view_reconstruction(
         db_path, seed.name1, seed.name2, focal(seed.name1), focal(seed.name2), seed.R, seed.t, seed.points3D,
         seed.idx1, seed.idx2, refine_focal=len(images) == 2 and (well_conditioned or shared),
-        num_threads=options.num_threads, images=images, keypoints=snap.keypoints)
+        num_threads=options.num_threads, images=images, keypoints=snap.keypoints, lock_timeout=options.lock_timeout)
     mapping.write_reconstruction(rec, output / "init")
     return rec
 
@@ -275,9 +297,10 @@ class _Calibrated:
 
 def _up_to_seed(db_path: Path, image_path: Path | None, output: Path, options: InitOptions,
                 overwrite: bool, progress: bool, timings: Timings) -> _Calibrated:
-    prepare_output(output, overwrite)
     with timings.stage("prepare"):
-        backup = prepare_database(db_path, image_path)
+        check_output(output, overwrite)  # everything that can refuse the run comes before any write
+        backup = prepare_database(db_path, image_path, options.lock_timeout)
+        prepare_output(output, overwrite)
     if image_path is not None:
         with timings.stage("extract"):
             extract(db_path, image_path, options, progress)
@@ -309,7 +332,7 @@ def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bo
     timings = Timings()
     c = _up_to_seed(db_path, image_path, output, options, overwrite, progress, timings)
     with timings.stage("write"):
-        images = write_calibration(db_path, c.calib)
+        images = write_calibration(db_path, c.calib, options)
         rec = build_seed_model(db_path, c.snap, images, c.seed, c.calib, c.images_in, output,
                                options) if reconstruct else None
     result = mapping.MappingResult({})
@@ -317,7 +340,7 @@ def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bo
         with timings.stage("map"):
             result = mapping.run_mapping(db_path, image_path if image_path is not None else db_path.parent,
                                          output, rec, images, options.mapping, num_threads=options.num_threads,
-                                         seed=options.seed, progress=progress)
+                                         seed=options.seed, progress=progress, lock_timeout=options.lock_timeout)
     with timings.stage("export"):
         report = _report(db_path, output, c, images,
                          {i: mapping.model_summary(m) for i, m in result.models.items()}, options)

@@ -40,6 +40,8 @@ BAD_FLAGS = [
     (["--num_threads", "two"], "invalid int value"),
     (["--num_threads", "0"], "num_threads"),
     (["--seed", "-1"], "seed"),
+    (["--lock_timeout", "-1"], "lock_timeout"),
+    (["--lock_timeout", "soon"], "invalid float value"),
     (["--no_such_flag"], "unrecognized arguments"),
 ]
 
