@@ -597,6 +597,8 @@ def check_integrity(path: str | os.PathLike[str], *, max_problems: int = 10) -> 
     p = Path(path)
     conn = _connect_ro(p)
     try:
+        # One read transaction: the tables are compared with each other, and another run may be writing.
+        conn.execute("BEGIN")
         rows = [r[0] for r in conn.execute(f"PRAGMA quick_check({int(max_problems)})")]
         # A row may hold several lines, headed "*** in database main ***".
         problems = [] if rows == ["ok"] else [
@@ -654,6 +656,10 @@ def exclusive_use(path: str | os.PathLike[str], timeout: float, poll: float = 0.
     p = Path(path)
     st = p.stat()
     with _FLOCKS_GUARD:
+        for key, old in list(_FLOCKS.items()):  # files deleted since: nobody can lock them any more
+            if os.fstat(old).st_nlink == 0:
+                os.close(old)
+                del _FLOCKS[key]
         fd = _FLOCKS.get((st.st_dev, st.st_ino))
         if fd is None:
             fd = _FLOCKS[(st.st_dev, st.st_ino)] = os.open(p, os.O_RDONLY)

@@ -72,7 +72,7 @@ def resolve_strategy(options: MatchingOptions, num_images: int) -> Strategy:
     return Strategy.SEQUENTIAL
 
 
-def run_polled(call: Callable[[pycolmap.CancellationToken], None], db_path: Path, *, total: int | None,
+def _run_polled(call: Callable[[pycolmap.CancellationToken], None], db_path: Path, *, total: int | None,
                on_progress: Callable[[int, int | None], None] | None, interval: float = 0.25,
                stop_grace: float = 3.0) -> None:
     """``call(token)``, a pycolmap matcher on `db_path`, in a worker thread; this thread reports
@@ -176,6 +176,6 @@ def match(
         def call(token):
             pycolmap.match_vocabtree(str(db_path), pairing_options=pairing, cancellation_token=token, **common)
     with database.exclusive_use(db_path, lock_timeout):
-        database.call_colmap(lambda: run_polled(call, db_path, total=total, on_progress=on_progress), db_path,
+        database.call_colmap(lambda: _run_polled(call, db_path, total=total, on_progress=on_progress), db_path,
                              timeout=lock_timeout)
     return strategy
