@@ -42,8 +42,8 @@ __all__ = [
     "FeatureOptions",
     "extract",
     "is_truncated_jpeg",
+    "feature_settings",
     "list_images",
-    "resolve_features",
 ]
 
 #: File name endings treated as images (case-insensitive); other files are ignored.
@@ -69,7 +69,7 @@ class FeatureOptions:
     camera_model: str = "SIMPLE_RADIAL"
     # COLMAP's default (-1) upsamples the image first: ~4x slower for ~2.6x the keypoints, which a
     # pair's F does not need on large images, but small ones do (docs/measurements.md, "SIFT").
-    # "auto": -1 when the images' longer side is at most `upsample_max_side`, else 0.
+    # "auto": per image, -1 when its longer side is at most `upsample_max_side`, else 0.
     first_octave: int | Literal["auto"] = "auto"
     upsample_max_side: int = 1200
     # With "auto", a collection of at most `few_images` images is upsampled and keeps up to
@@ -94,8 +94,8 @@ class FeatureOptions:
 class Extraction:
     """What the extraction stage did."""
 
-    first_octave: int  # the SIFT settings used
-    max_num_features: int
+    # names extracted now, by the SIFT settings used (first octave, feature cap)
+    settings: dict[tuple[int, int], list[str]] = field(default_factory=dict)
     extracted: list[str] = field(default_factory=list)  # names extracted now
     skipped: list[str] = field(default_factory=list)  # names that could not be used, with a warning
 
@@ -110,18 +110,6 @@ def list_images(image_path: str | os.PathLike[str]) -> list[str]:
         if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith("."):
             names.append(p.relative_to(root).as_posix())
     return sorted(names)
-
-
-def typical_max_side(image_path: str | os.PathLike[str], sample: int = 5) -> int | None:
-    """The median longer side (pixels) of up to `sample` images of the folder (None if none reads)."""
-    import cv2
-
-    sides = []
-    for name in list_images(image_path)[:sample]:
-        im = cv2.imread(str(Path(image_path) / name), cv2.IMREAD_UNCHANGED)
-        if im is not None:
-            sides.append(max(im.shape[:2]))
-    return int(sorted(sides)[len(sides) // 2]) if sides else None
 
 
 def is_truncated_jpeg(path: str | os.PathLike[str]) -> bool:
@@ -152,19 +140,15 @@ def is_truncated_jpeg(path: str | os.PathLike[str]) -> bool:
     return True  # ran out of data before the first scan
 
 
-def resolve_features(image_path: str | os.PathLike[str], options: FeatureOptions) -> tuple[int, int]:
-    """SIFT's first octave and feature cap: as configured, or for "auto" by the images' number and
-    size (see `FeatureOptions`)."""
+def feature_settings(options: FeatureOptions, *, num_images: int, max_side: int | None) -> tuple[int, int]:
+    """SIFT's first octave and feature cap for an image whose longer side is `max_side` pixels (None:
+    unknown) in a collection of `num_images`: as configured, or for "auto" by the image's own size
+    (see `FeatureOptions`), so that a folder mixing sizes extracts each image as it needs."""
     if options.first_octave != "auto":
         return int(options.first_octave), options.max_num_features
-    count = len(list_images(image_path))
-    if count <= options.few_images:
-        n = max(options.max_num_features, options.few_images_max_num_features)
-        logger.info("%d images: SIFT first octave -1 and up to %d features (every match counts)", count, n)
-        return -1, n
-    side = typical_max_side(image_path)
-    octave = -1 if side is not None and side <= options.upsample_max_side else 0
-    logger.info("SIFT first octave %d (images of about %s px)", octave, side)
+    if num_images <= options.few_images:
+        return -1, max(options.max_num_features, options.few_images_max_num_features)
+    octave = -1 if max_side is None or max_side <= options.upsample_max_side else 0
     return octave, options.max_num_features
 
 
@@ -219,18 +203,19 @@ def extract(
     and :func:`database.call_colmap` (another program's short lock is waited for).
     """
     db_path, image_path = Path(db_path), Path(image_path)
-    first_octave, max_num_features = resolve_features(image_path, options)
-    result = Extraction(first_octave, max_num_features)
+    result = Extraction()
     names = list_images(image_path) if image_names is None else sorted(set(image_names))
     good, result.skipped = _usable_files(image_path, names)
     database.create_database(db_path)  # whole, or not at all
     # What is still to do is decided inside the lock: a run that waited for another finds it done.
     with database.exclusive_use(db_path, lock_timeout):
-        todo = _extract_missing(db_path, image_path, options, good, first_octave, max_num_features,
-                                num_threads=num_threads, on_progress=on_progress, batch_size=batch_size,
-                                lock_timeout=lock_timeout)
+        settings = _extract_missing(db_path, image_path, options, good, num_images=len(names),
+                                    num_threads=num_threads, on_progress=on_progress, batch_size=batch_size,
+                                    lock_timeout=lock_timeout)
     done = database.names_with_features(db_path)
-    for name in todo:
+    for key, group in settings.items():
+        result.settings[key] = [n for n in group if n in done]
+    for name in sorted(n for group in settings.values() for n in group):
         if name in done:
             result.extracted.append(name)
         else:
@@ -240,41 +225,53 @@ def extract(
     return result
 
 
-def _extract_missing(db_path: Path, image_path: Path, options: FeatureOptions, good: list[str], first_octave: int,
-                     max_num_features: int, *, num_threads: int, on_progress: Callable[[int, int], None] | None,
-                     batch_size: int, lock_timeout: float) -> list[str]:
-    """Import and extract the images of `good` that have no features yet; returns them."""
+def _extract_missing(db_path: Path, image_path: Path, options: FeatureOptions, good: list[str], *, num_images: int,
+                     num_threads: int, on_progress: Callable[[int, int], None] | None, batch_size: int,
+                     lock_timeout: float) -> dict[tuple[int, int], list[str]]:
+    """Import and extract the images of `good` that have no features yet; returns them by the SIFT
+    settings (first octave, feature cap) each was extracted with."""
     in_db = database.image_cameras(db_path)
     done = database.names_with_features(db_path) if in_db else set()
     todo = [n for n in good if n not in done]
     if not todo:
         logger.info("features: all %d images already extracted", len(good))
-        return todo
+        return {}
 
     def colmap(call):
         return database.call_colmap(call, db_path, timeout=lock_timeout)
 
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = num_threads
-    extraction.use_gpu = False
-    extraction.max_image_size = options.max_image_size
-    extraction.sift.max_num_features = max_num_features
-    extraction.sift.first_octave = first_octave
-    logger.info("extracting SIFT for %d image(s) (%d already done)", len(todo), len(good) - len(todo))
     mode = _PYCOLMAP_CAMERA_MODES[options.camera_mode]
     # Import first, in name order, so that image ids do not depend on which extraction thread
-    # finished first (they did: results changed from run to run with two threads).
+    # finished first (they did: results changed from run to run with two threads). The import also
+    # gives every image's size, which decides its SIFT settings.
     new = [n for n in todo if n not in in_db]
     if new:
         reader = _reader_options(options, set(in_db.values()))
         colmap(lambda: pycolmap.import_images(str(db_path), str(image_path), mode, image_names=new, options=reader))
-    batches = [todo] if on_progress is None else [todo[i:i + batch_size] for i in range(0, len(todo), batch_size)]
+    records = database.read_images(db_path)
+    settings: dict[tuple[int, int], list[str]] = {}
+    for name in todo:
+        rec = records.get(name)
+        side = None if rec is None else max(rec.width, rec.height)
+        settings.setdefault(feature_settings(options, num_images=num_images, max_side=side), []).append(name)
+    logger.info("extracting SIFT for %d image(s) (%d already done): %s", len(todo), len(good) - len(todo),
+                "; ".join(f"{len(v)} at first octave {o}, up to {n} features" for (o, n), v in settings.items()))
     reader = _reader_options(options, set(database.image_cameras(db_path).values()))
-    for k, names_k in enumerate(batches):
-        colmap(lambda names_k=names_k: pycolmap.extract_features(
-            str(db_path), str(image_path), image_names=names_k, camera_mode=mode, reader_options=reader,
-            extraction_options=extraction, device=pycolmap.Device.cpu))
-        if on_progress is not None:
-            on_progress(sum(len(b) for b in batches[:k + 1]), len(todo))
-    return todo
-
+    finished = 0
+    for (octave, max_num_features), group in sorted(settings.items()):
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = num_threads
+        extraction.use_gpu = False
+        extraction.max_image_size = options.max_image_size
+        extraction.sift.max_num_features = max_num_features
+        extraction.sift.first_octave = octave
+        step = len(group) if on_progress is None else batch_size
+        batches = [group[i:i + step] for i in range(0, len(group), step)]
+        for names_k in batches:
+            colmap(lambda names_k=names_k, extraction=extraction: pycolmap.extract_features(
+                str(db_path), str(image_path), image_names=names_k, camera_mode=mode, reader_options=reader,
+                extraction_options=extraction, device=pycolmap.Device.cpu))
+            finished += len(names_k)
+            if on_progress is not None:
+                on_progress(finished, len(todo))
+    return settings

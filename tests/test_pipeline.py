@@ -170,15 +170,35 @@ def test_presets_load_and_default_toml_is_the_defaults():
         load_options(preset)
 
 
-def test_few_images_get_upsampled_features(tmp_path, demo_scene):
+def test_sift_settings_follow_each_image():
+    """"auto": each image by its own size (a folder may mix sizes), few images upsampled whatever
+    their size; an explicit first octave is kept."""
     fo = load_options().features
-    few = tmp_path / "few"
-    few.mkdir()
-    for p in sorted(demo_scene.image_dir.iterdir())[:2]:
-        shutil.copy(p, few / p.name)
-    assert features.resolve_features(few, fo) == (-1, fo.few_images_max_num_features)
-    fo.first_octave = 0  # an explicit choice is kept
-    assert features.resolve_features(few, fo) == (0, fo.max_num_features)
+    big, small = fo.upsample_max_side + 1, fo.upsample_max_side
+    assert features.feature_settings(fo, num_images=2, max_side=big) == (-1, fo.few_images_max_num_features)
+    assert features.feature_settings(fo, num_images=50, max_side=big) == (0, fo.max_num_features)
+    assert features.feature_settings(fo, num_images=50, max_side=small) == (-1, fo.max_num_features)
+    assert features.feature_settings(fo, num_images=50, max_side=None) == (-1, fo.max_num_features)
+    fo.first_octave = 0
+    assert features.feature_settings(fo, num_images=2, max_side=small) == (0, fo.max_num_features)
+
+
+def test_folder_of_two_sizes_extracts_each_as_it_needs(tmp_path, demo_scene):
+    """Half the images enlarged past `upsample_max_side`: those extracted at octave 0, the rest at -1."""
+    import cv2
+
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    names = sorted(p.name for p in demo_scene.image_dir.iterdir())[:4]
+    for i, name in enumerate(names):
+        im = cv2.imread(str(demo_scene.image_dir / name))
+        if i % 2:
+            im = cv2.resize(im, None, fx=1400 / max(im.shape[:2]), fy=1400 / max(im.shape[:2]))
+        cv2.imwrite(str(folder / name), im)
+    fo = load_options().features
+    result = features.extract(tmp_path / "db.db", folder, fo, num_threads=1)
+    assert result.settings == {(-1, fo.max_num_features): names[0::2], (0, fo.max_num_features): names[1::2]}
+    assert result.extracted == names
 
 
 def test_calibrate_writes_focal_lengths_and_stops(demo_scene, tmp_path, capsys):
