@@ -855,6 +855,25 @@ def _matches_blob(rows: int, cols: int, data: bytes | None) -> np.ndarray:
     return np.frombuffer(data, dtype="<u4").reshape(rows, cols)[:, :2].astype(np.int64)
 
 
+def read_pair_graph(db_path: str | os.PathLike[str]) -> list[tuple[str, str, int, str]]:
+    """Every verified pair as (name1, name2, inliers, configuration name), without the matches
+    themselves: what the split into scenes needs. Empty when nothing was verified."""
+    names = {v: k for k, v in TwoViewConfig.__dict__.items() if not k.startswith("_")}
+    conn = _connect_ro(Path(db_path))
+    try:
+        id_to_name = dict(conn.execute("SELECT image_id, name FROM images"))
+        rows = conn.execute("SELECT pair_id, rows, config FROM two_view_geometries").fetchall()
+    finally:
+        conn.close()
+    out = []
+    for pair_id, n, config in rows:
+        id1, id2 = pair_id_to_image_pair(int(pair_id))
+        if id1 in id_to_name and id2 in id_to_name:
+            a, b = sorted((id_to_name[id1], id_to_name[id2]))
+            out.append((a, b, int(n or 0), names.get(config, "UNDEFINED")))
+    return sorted(out)
+
+
 def read_verified_pairs(
     db_path: str | os.PathLike[str],
     min_inliers: int,
@@ -920,6 +939,14 @@ class Snapshot:
     images: dict[str, ImageRecord]
     keypoints: dict[str, np.ndarray] = field(repr=False)
     pairs: list[PairMatches] = field(repr=False)
+
+    def subset(self, names: Iterable[str]) -> Snapshot:
+        """The part of the snapshot about the images `names` (one scene): their records, keypoints and
+        the pairs between them."""
+        keep = set(names)
+        return Snapshot(self.path, {n: r for n, r in self.images.items() if n in keep},
+                        {n: k for n, k in self.keypoints.items() if n in keep},
+                        [p for p in self.pairs if p.name1 in keep and p.name2 in keep])
 
 
 def read_snapshot(db_path: str | os.PathLike[str], *, min_matches: int) -> Snapshot:

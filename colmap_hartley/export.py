@@ -292,45 +292,57 @@ def _drawable_points(points: np.ndarray, colours: np.ndarray) -> tuple[np.ndarra
 # Back ends (run in the child process)
 
 
+class _Filament:
+    """open3d's OffscreenRenderer (Filament), kept for several pictures of one size: its start and its
+    first frame (shader compilation) cost about 1 s on a software Vulkan device, a later frame 0.3 s.
+    May abort the process: child only."""
+
+    def __init__(self, width: int, height: int):
+        import open3d as o3d
+
+        self.o3d, self.width, self.height = o3d, width, height
+        self.renderer = o3d.visualization.rendering.OffscreenRenderer(width, height)
+
+    def render(self, points: np.ndarray, colours: np.ndarray, cameras: list[dict]) -> np.ndarray:
+        o3d, width, height = self.o3d, self.width, self.height
+        rendering = o3d.visualization.rendering
+        view, frustum_depth = _choose_view(points, cameras, width / height)
+        points, colours = _drawable_points(points, colours)
+        scene = self.renderer.scene
+        scene.clear_geometry()
+        scene.set_background([*_BACKGROUND, 1.0])
+        # Post-processing (tone mapping) would turn the white background grey.
+        scene.view.set_post_processing(False)
+        if len(points):
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+            pcd.colors = o3d.utility.Vector3dVector(colours)
+            material = rendering.MaterialRecord()
+            material.shader = "defaultUnlit"
+            material.point_size = max(2.0, 4.0 * width / 1280)
+            scene.add_geometry("points", pcd, material)
+        if cameras:
+            vertices, lines = _frustum_lines(cameras, frustum_depth)
+            line_set = o3d.geometry.LineSet(
+                o3d.utility.Vector3dVector(vertices), o3d.utility.Vector2iVector(lines)
+            )
+            line_set.paint_uniform_color(_FRUSTUM_COLOUR)
+            material = rendering.MaterialRecord()
+            material.shader = "unlitLine"
+            material.line_width = max(1.5, 2.5 * width / 1280)
+            scene.add_geometry("cameras", line_set, material)
+        camera = scene.camera
+        camera.set_projection(
+            view.vertical_fov_deg, width / height, view.near, view.far, rendering.Camera.FovType.Vertical
+        )
+        camera.look_at(view.target, view.eye, view.up)
+        return np.asarray(self.renderer.render_to_image())[:, :, :3].copy()
+
+
 def _render_filament(
     points: np.ndarray, colours: np.ndarray, cameras: list[dict], width: int, height: int
 ) -> np.ndarray:
     """Render with open3d's OffscreenRenderer (Filament). May abort the process: child only."""
-    import open3d as o3d
-
-    rendering = o3d.visualization.rendering
-    view, frustum_depth = _choose_view(points, cameras, width / height)
-    points, colours = _drawable_points(points, colours)
-    renderer = rendering.OffscreenRenderer(width, height)
-    scene = renderer.scene
-    scene.set_background([*_BACKGROUND, 1.0])
-    # Post-processing (tone mapping) would turn the white background grey.
-    scene.view.set_post_processing(False)
-
-    if len(points):
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-        pcd.colors = o3d.utility.Vector3dVector(colours)
-        material = rendering.MaterialRecord()
-        material.shader = "defaultUnlit"
-        material.point_size = max(2.0, 4.0 * width / 1280)
-        scene.add_geometry("points", pcd, material)
-    if cameras:
-        vertices, lines = _frustum_lines(cameras, frustum_depth)
-        line_set = o3d.geometry.LineSet(
-            o3d.utility.Vector3dVector(vertices), o3d.utility.Vector2iVector(lines)
-        )
-        line_set.paint_uniform_color(_FRUSTUM_COLOUR)
-        material = rendering.MaterialRecord()
-        material.shader = "unlitLine"
-        material.line_width = max(1.5, 2.5 * width / 1280)
-        scene.add_geometry("cameras", line_set, material)
-
-    camera = scene.camera
-    camera.set_projection(
-        view.vertical_fov_deg, width / height, view.near, view.far, rendering.Camera.FovType.Vertical
-    )
-    camera.look_at(view.target, view.eye, view.up)
-    return np.asarray(renderer.render_to_image())[:, :, :3].copy()
+    return _Filament(width, height).render(points, colours, cameras)
 
 
 def _render_legacy(
@@ -383,10 +395,55 @@ def _render_legacy(
     return (np.clip(buffer, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
+def draw_caption(image: np.ndarray, lines: list[str]) -> np.ndarray:
+    """`lines` of text on a light band at the bottom of the RGB `image` (same size; OpenCV's Hershey
+    font knows ASCII only, other letters show as '?'; a line too long for the width is cut with '...')."""
+    import cv2
+
+    if not lines:
+        return image
+    h, w = image.shape[:2]
+    scale = max(0.35, min(0.6, w / 2200))
+    step = int(round(38 * scale))
+    band = min(h, step * len(lines) + step // 2)
+    out = image.copy()
+    out[h - band:] = (0.25 * out[h - band:] + 0.75 * 255).astype(np.uint8)
+    for k, line in enumerate(lines):
+        text = line.encode("ascii", "replace").decode("ascii")
+        while text and cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > w - 20:
+            text = text[:-4] + "..." if len(text) > 4 else ""
+        cv2.putText(out, text, (10, h - band + step * (k + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    return out
+
+
+def tile_pngs(paths: list[Path], out: Path, *, columns: int = 2, tile_width: int = 960) -> Path | None:
+    """The PNGs `paths` side by side (`columns` per row, each scaled to `tile_width`) in one PNG at `out`:
+    the overview of a collection's scenes. None (nothing written) when none of them reads."""
+    import cv2
+
+    tiles = [im for im in (cv2.imread(str(p)) for p in paths) if im is not None]
+    if not tiles:
+        return None
+    tiles = [cv2.resize(t, (tile_width, int(round(t.shape[0] * tile_width / t.shape[1]))),
+                        interpolation=cv2.INTER_AREA) for t in tiles]
+    height = max(t.shape[0] for t in tiles)
+    blank = np.full((height, tile_width, 3), 255, np.uint8)
+    padded = [np.vstack([t, np.full((height - t.shape[0], tile_width, 3), 255, np.uint8)]) for t in tiles]
+    padded += [blank] * (-len(padded) % columns)
+    rows = [np.hstack(padded[i:i + columns]) for i in range(0, len(padded), columns)]
+    ok, png = cv2.imencode(".png", np.vstack(rows))
+    if not ok:
+        return None
+    return files.write_bytes(out, png.tobytes(), what="the scenes' overview")
+
+
 def _render_files(
-    points_path: Path, cameras_path: Path, png_path: Path, width: int, height: int, backend: str
+    points_path: Path, cameras_path: Path, png_path: Path, width: int, height: int, backend: str,
+    caption: list[str] = (), renderer: _Filament | None = None,
 ) -> None:
-    """Child-process body: read the exported files, render with ``backend``, write the PNG."""
+    """Child-process body: read the exported files, render with ``backend`` (or the kept `renderer`),
+    write the PNG."""
     import cv2
     import open3d as o3d
 
@@ -394,15 +451,106 @@ def _render_files(
     points = np.asarray(pcd.points, float)
     colours = np.asarray(pcd.colors, float) if pcd.has_colors() else np.full((len(points), 3), 0.3)
     cameras = json.loads(Path(cameras_path).read_text())
-    render = {"filament": _render_filament, "legacy": _render_legacy}[backend]
-    image = render(points, colours, cameras, width, height)
+    if renderer is not None:
+        image = renderer.render(points, colours, cameras)
+    else:
+        image = {"filament": _render_filament, "legacy": _render_legacy}[backend](points, colours, cameras,
+                                                                                  width, height)
     if image.shape[:2] != (height, width):
         raise RuntimeError(f"{backend} returned an image of shape {image.shape}, expected {(height, width)}")
+    image = draw_caption(image, list(caption))
     # Encoded in memory: cv2.imwrite aborts the process (libpng) when the disk fills up.
     ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError("PNG encoding failed")
     Path(png_path).write_bytes(png.tobytes())
+
+
+_REPLY = "@colmap-hartley-render "  # marks the worker's replies among open3d's own output on stdout
+
+
+def _serve(width: int, height: int) -> None:
+    """The render worker's body: start Filament and draw a first frame while the run does other
+    work, then render every job (one JSON line on stdin) until stdin closes."""
+    renderer = _Filament(width, height)
+    renderer.render(np.random.default_rng(0).random((16, 3)), np.full((16, 3), 0.5), [])  # compiles the shaders
+    print(_REPLY + json.dumps({"ready": True}), flush=True)
+    for line in sys.stdin:
+        job = json.loads(line)
+        try:
+            _render_files(Path(job["points"]), Path(job["cameras"]), Path(job["png"]), width, height, "filament",
+                          job.get("caption", []), renderer=renderer)
+            reply = {"ok": True}
+        except Exception as exc:  # reported to the parent, which falls back to one-shot rendering
+            reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        print(_REPLY + json.dumps(reply), flush=True)
+
+
+class RenderWorker:
+    """A rendering child process started early (``python -m colmap_hartley.export --serve``): open3d's
+    import and Filament's start (about 1.5 s) overlap with extraction and matching instead of
+    waiting at the end, and one renderer draws every scene of a collection. When it cannot render
+    (no Vulkan driver: Filament aborts the child), `render_png` falls back to one-shot children."""
+
+    def __init__(self, width: int, height: int):
+        import queue
+        import threading
+
+        self.width, self.height = width, height
+        self.replies: queue.Queue = queue.Queue()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "colmap_hartley.export", "--serve", "--width", str(width), "--height", str(height)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=_child_env())
+
+        def read():
+            for line in self.proc.stdout:
+                if line.startswith(_REPLY):
+                    self.replies.put(json.loads(line[len(_REPLY):]))
+            self.replies.put(None)  # the child is gone
+
+        threading.Thread(target=read, name="render-worker", daemon=True).start()
+
+    def render(self, points: Path, cameras: Path, png: Path, caption: Path, timeout: float) -> bool:
+        """True when the worker wrote `png`; False when it failed, died or timed out (it is then closed)."""
+        import queue
+
+        if self.proc.poll() is not None:
+            return False
+        job = {"points": str(points), "cameras": str(cameras), "png": str(png),
+               "caption": json.loads(Path(caption).read_text())}
+        try:
+            self.proc.stdin.write(json.dumps(job) + "\n")
+            self.proc.stdin.flush()
+            deadline = time.monotonic() + timeout
+            while True:
+                reply = self.replies.get(timeout=max(0.0, deadline - time.monotonic()))
+                if reply is None or "ok" in reply:
+                    break
+        except (OSError, queue.Empty):
+            reply = None
+        if reply is None:
+            self.close()
+            return False
+        if not reply["ok"]:
+            logger.warning("the render worker failed: %s", reply.get("error"))
+        return bool(reply["ok"])
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.proc.stdin.close()
+                self.proc.wait(timeout=5)
+            except (OSError, subprocess.TimeoutExpired):
+                self.proc.kill()
+                self.proc.wait()
+
+
+def _child_env() -> dict:
+    env = dict(os.environ)
+    # The child must import this package even when it is not installed (e.g. run from a checkout).
+    package_root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+    return env
 
 
 # --------------------------------------------------------------------------------------------------
@@ -424,6 +572,8 @@ def render_png(
     width: int = 1280,
     height: int = 960,
     backends: tuple[str, ...] = BACKENDS,
+    caption: list[str] = (),
+    worker: RenderWorker | None = None,
 ) -> None:
     """Render the coloured points and every registered camera's frustum to a PNG, offscreen.
 
@@ -438,6 +588,8 @@ def render_png(
         path: Output PNG file (parent directories are created).
         width, height: Image size in pixels.
         backends: Rendering back ends to try, from ``("filament", "legacy")``.
+        caption: Lines of text written at the bottom of the picture (`draw_caption`).
+        worker: A started `RenderWorker` of this size, tried first (Filament).
     """
     unknown = [b for b in backends if b not in BACKENDS]
     if unknown:
@@ -451,19 +603,30 @@ def render_png(
         logger.warning("Nothing to render (no points, no registered images); no PNG written to %s", path)
         return
 
-    env = dict(os.environ)
-    # The child must import this package even when it is not installed (e.g. run from a checkout).
-    package_root = str(Path(__file__).resolve().parents[1])
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+    env = _child_env()
     with tempfile.TemporaryDirectory(prefix="colmap_hartley_render_") as tmp:
         points_path, cameras_path = Path(tmp) / "points.ply", Path(tmp) / "cameras.json"
         _write_points(xyz, rgb, points_path)
         cameras_path.write_text(json.dumps(cameras))
+        caption_path = Path(tmp) / "caption.json"
+        caption_path.write_text(json.dumps(list(caption)))
         tmp_png = Path(tmp) / "render.png"
+        tried_worker = False
+        if worker is not None and "filament" in backends and (worker.width, worker.height) == (width, height):
+            tried_worker = True
+            if worker.render(points_path, cameras_path, tmp_png, caption_path, _RENDER_TIMEOUT_S) and \
+                    not _is_blank(tmp_png):
+                files.write_bytes(path, tmp_png.read_bytes(), what="the rendering")
+                logger.info("Rendered %d points and %d cameras to %s (%.1f s)", len(xyz), len(cameras), path,
+                            time.perf_counter() - t0)
+                return
         for backend in backends:
+            if tried_worker and backend == "filament" and worker.proc.poll() is not None:
+                continue  # the worker died in Filament: a fresh child would die the same way
             command = [
                 sys.executable, "-m", "colmap_hartley.export", str(points_path), str(cameras_path),
                 str(tmp_png), "--width", str(width), "--height", str(height), "--backend", backend,
+                "--caption", str(caption_path),
             ]  # fmt: skip
             try:
                 result = subprocess.run(
@@ -497,15 +660,23 @@ def render_png(
 def main(argv: list[str] | None = None) -> int:
     """Child-process entry point: ``python -m colmap_hartley.export POINTS CAMERAS PNG``."""
     parser = argparse.ArgumentParser(description="Render a PLY and camera frusta to a PNG (offscreen).")
-    parser.add_argument("points", type=Path, help="PLY point cloud (with colours)")
-    parser.add_argument("cameras", type=Path, help="JSON list of cameras: name, width, height, K, R, t")
-    parser.add_argument("png", type=Path, help="output PNG")
+    parser.add_argument("points", type=Path, nargs="?", help="PLY point cloud (with colours)")
+    parser.add_argument("cameras", type=Path, nargs="?", help="JSON list of cameras: name, width, height, K, R, t")
+    parser.add_argument("png", type=Path, nargs="?", help="output PNG")
     parser.add_argument("--width", type=int, default=1280)
     parser.add_argument("--height", type=int, default=960)
     parser.add_argument("--backend", choices=BACKENDS, default="filament")
+    parser.add_argument("--caption", type=Path, help="JSON list of text lines written at the bottom")
+    parser.add_argument("--serve", action="store_true", help="a render worker: jobs as JSON lines on stdin")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    _render_files(args.points, args.cameras, args.png, args.width, args.height, args.backend)
+    if args.serve:
+        _serve(args.width, args.height)
+        return 0
+    if args.png is None:
+        parser.error("POINTS, CAMERAS and PNG are needed (or --serve)")
+    caption = json.loads(args.caption.read_text()) if args.caption else []
+    _render_files(args.points, args.cameras, args.png, args.width, args.height, args.backend, caption)
     return 0
 
 

@@ -28,6 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from colmap_hartley import calibration, pairs, radial
+from colmap_hartley.parallel import PairMap
 from colmap_hartley.radial import DistortionOptions, DistortionStatus
 from colmap_hartley.statuses import describe
 
@@ -80,23 +81,33 @@ def _size(snap: Snapshot, name: str) -> tuple[int, int]:
     return im.width, im.height
 
 
+def _jacobian_task(task: tuple) -> np.ndarray:
+    """A pool task: `radial.focal_kappa_jacobian` of a pair's undistorted inliers, measured from the
+    observed pixels."""
+    x1u, x2u, s1, s2, k1, k2, step = task
+    return radial.focal_kappa_jacobian(radial.distort_pixels(x1u, s1, k1), radial.distort_pixels(x2u, s2, k2),
+                                       s1, s2, k1, k2, step)
+
+
+def _distortion_task(task: tuple) -> radial.PairDistortion:
+    """A pool task: `radial.estimate_pair` (positional and keyword arguments)."""
+    args, kwargs = task
+    return radial.estimate_pair(*args, **kwargs)
+
+
 def _kappa_nuisance(snap: Snapshot, geometries: list[pairs.PairGeometry], kappa: dict[str, float],
                     pooled: radial.PooledDistortion, options: DistortionOptions,
-                    calibration_options: calibration.CalibrationOptions
+                    calibration_options: calibration.CalibrationOptions, pool: PairMap | None = None
                     ) -> tuple[calibration.Nuisance, dict[tuple[str, str], str]]:
     """The kappas as a nuisance of the focal fit, and the pairs whose focal they leave undetermined
     (of the pairs the calibration can use at all)."""
     jac, not_separable = {}, {}
     max_pair_sigma = calibration_options.max_pair_sigma
-    for g in geometries:
-        if len(g.x1) < calibration_options.min_inliers or g.homography_ratio > calibration_options.max_homography_ratio:
-            continue
-        # The inliers are undistorted pixels; the sensitivity is measured from the observed ones.
-        s1, s2 = _size(snap, g.name1), _size(snap, g.name2)
-        x1 = radial.distort_pixels(g.x1, s1, kappa.get(g.name1, 0.0))
-        x2 = radial.distort_pixels(g.x2, s2, kappa.get(g.name2, 0.0))
-        J = radial.focal_kappa_jacobian(x1, x2, s1, s2, kappa.get(g.name1, 0.0), kappa.get(g.name2, 0.0),
-                                        options.jacobian_step)
+    usable = [g for g in geometries if len(g.x1) >= calibration_options.min_inliers
+              and g.homography_ratio <= calibration_options.max_homography_ratio]
+    tasks = [(g.x1, g.x2, _size(snap, g.name1), _size(snap, g.name2), kappa.get(g.name1, 0.0),
+              kappa.get(g.name2, 0.0), options.jacobian_step) for g in usable]
+    for g, J in zip(usable, (pool or PairMap()).map(_jacobian_task, tasks)):
         keys = [pooled.images[g.name1].group, pooled.images[g.name2].group]
         jac[(g.name1, g.name2)] = (J, keys)
         if np.all(np.isfinite(J)):
@@ -141,10 +152,12 @@ def _inputs(geometries: list[pairs.PairGeometry], not_separable: dict) -> list[c
 
 def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dict[str, calibration.ImageInput],
               options: calibration.CalibrationOptions, fundamental_options: FundamentalOptions,
-              distortion: DistortionOptions, *, seed: int, progress: bool = False) -> LensCalibration:
+              distortion: DistortionOptions, *, seed: int, progress: bool = False,
+              pool: PairMap | None = None) -> LensCalibration:
     """Distortion per image, then the focal calibration of the undistorted pairs (module docstring).
     `observed` are the pairs' robust F of the observed pixels. Without distortion (disabled, or
-    camera models without a radial term) it is the calibration of `observed`."""
+    camera models without a radial term) it is the calibration of `observed`. `pool` spreads the
+    per-pair work over processes."""
     names = sorted(images_in)
     radial_models = all(snap.images[n].model in RADIAL_MODELS for n in names)
     if not (distortion.enabled and radial_models):
@@ -154,7 +167,8 @@ def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dic
     if len(names) <= o.few_images and o.block_bootstrap == 0:
         o = dataclasses.replace(o, block_bootstrap=o.few_images_bootstrap)
     by_pair = {(p.name1, p.name2): p for p in snap.pairs}
-    pd = []
+    pd: list[radial.PairDistortion | None] = []
+    tasks = []
     for g in observed:
         if g.homography_ratio > options.max_homography_ratio:
             # A plane or a pure rotation determines no F, so no lens either (a kappa would only bend
@@ -164,23 +178,22 @@ def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dic
                                             detail=f"planar scene or pure rotation ({g.homography_ratio:.0%} of the "
                                                    "inliers fit one homography)"))
             continue
+        pd.append(None)
         x1, x2 = pairs.verified_matches(snap, by_pair[(g.name1, g.name2)])
-        pd.append(radial.estimate_pair(x1, x2, _size(snap, g.name1), _size(snap, g.name2), o, g.name1, g.name2,
-                                       F_init=g.F, seed=seed))
+        tasks.append(((x1, x2, _size(snap, g.name1), _size(snap, g.name2), o, g.name1, g.name2),
+                      {"F_init": g.F, "seed": seed}))
+    with tqdm(total=len(tasks), desc="lens", unit="pair", disable=not progress or not tasks) as bar:
+        estimated = iter((pool or PairMap()).map(_distortion_task, tasks, progress=lambda: bar.update(1)))
+    pd = [d if d is not None else next(estimated) for d in pd]
 
     kept = {(g.name1, g.name2): g for g in observed}
 
     def run(pooled: radial.PooledDistortion):
         kappa = {n: v.kappa for n, v in pooled.images.items()}
-        geometries = []
-        for pm in tqdm(snap.pairs, desc="pairs (undistorted)", unit="pair", disable=not progress):
-            if not kappa.get(pm.name1) and not kappa.get(pm.name2):  # no lens on either: the pinhole F stands
-                g = kept.get((pm.name1, pm.name2))
-            else:
-                g = pairs.estimate_pair(snap, pm, fundamental_options, seed=seed, kappa=kappa)
-            if g is not None:
-                geometries.append(g)
-        nuisance, not_separable = _kappa_nuisance(snap, geometries, kappa, pooled, o, options)
+        # No lens on either image: the pinhole F stands.
+        geometries = pairs.estimate_pairs(snap, fundamental_options, seed=seed, progress=progress, kappa=kappa,
+                                          reuse=kept, pool=pool, desc="pairs (undistorted)")
+        nuisance, not_separable = _kappa_nuisance(snap, geometries, kappa, pooled, o, options, pool)
         calib = calibration.calibrate(_inputs(geometries, not_separable), images_in, options, seed=seed,
                                       nuisances=[nuisance])
         return geometries, calib

@@ -516,27 +516,30 @@ def _quality(models: Mapping[int, pycolmap.Reconstruction]) -> tuple:
 
 def run_mapping(db_path: Path, image_dir: Path, output: Path, init_rec: pycolmap.Reconstruction | None,
                 images: Mapping[str, ImageRecord], options: MappingOptions, *, num_threads: int, seed: int,
-                progress: bool = False, lock_timeout: float = 30.0) -> MappingResult:
+                progress: bool = False, lock_timeout: float = 30.0, restrict: bool = False) -> MappingResult:
     """The mapping stage: continue from the two-view model (OUTPUT/init) into OUTPUT/sparse/<i>.
 
+    ``images`` are the images to map (one scene); with ``restrict`` COLMAP is told to map only these
+    (``image_names``), for a database that holds other scenes too.
     With two images the two-view model is the reconstruction (COLMAP itself gives none there).
     Incremental: our seed first; when images are left out, the same with points triangulated from
     smaller angles (forward motion), then COLMAP choosing its own seed from our calibration; the
     most complete model wins. Cameras with a user prior keep their intrinsics fixed.
     """
     sparse = output / "sparse"
+    names = sorted(images) if restrict else ()
     if len(images) == 2:
         write_reconstruction(init_rec, sparse / "0")
         return MappingResult({0: init_rec}, [("two-view model", init_rec.num_reg_images())])
     if options.mapper is Mapper.GLOBAL:
         models = global_mapping(db_path, image_dir, sparse, options, num_threads=num_threads, seed=seed,
-                                lock_timeout=lock_timeout)
+                                image_names=names, lock_timeout=lock_timeout)
         return MappingResult(models, [("global mapper", _quality(models)[0])])
     constant = sorted({r.camera_id for r in images.values() if r.has_prior_focal_length})
 
     def attempt(name: str, out: Path, tri_angle: float, own_seed: bool) -> dict:
         inc = incremental_options(options, num_threads=num_threads, seed=seed, constant_camera_ids=constant,
-                                  min_tri_angle=tri_angle)
+                                  min_tri_angle=tri_angle, image_names=names)
         bar = tqdm(total=len(images), initial=2 if own_seed else 0, desc=f"mapping ({name})", unit="image",
                    disable=not progress)
         try:

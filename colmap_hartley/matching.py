@@ -3,7 +3,8 @@
 Verified against pycolmap 4.2.1: the ``match_*`` functions skip pairs that already have matches, and
 run geometric verification (``TwoViewGeometryOptions``) on the new ones; a pair of two cameras that
 both have ``has_prior_focal_length`` is verified as CALIBRATED (E), otherwise UNCALIBRATED (F).
-Vocabulary-tree matching needs a tree file (there is no network to download one).
+A collection larger than exhaustive matching serves is matched by retrieval from its own
+vocabulary (`retrieval`) unless the user gives a vocabulary-tree file.
 
 Progress: pycolmap's matchers report none, and text pair lists (``match_image_pairs``) are split on
 spaces by COLMAP, so that a name like "Bild Nr 3.jpg" never matched. Instead ONE matcher call runs in a
@@ -21,25 +22,27 @@ import logging
 import os
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
 import pycolmap
 
-from colmap_hartley import database
+from colmap_hartley import database, retrieval
+from colmap_hartley.retrieval import RetrievalOptions
 from colmap_hartley.validation import check_fields
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["MatchingOptions", "Strategy", "match"]
+__all__ = ["Matched", "MatchingOptions", "Strategy", "match"]
 
 
 class Strategy(StrEnum):
-    AUTO = "auto"  # exhaustive up to `exhaustive_max_images`, then a vocabulary tree if given, else sequential
+    AUTO = "auto"  # exhaustive up to `exhaustive_max_images`, then the user's tree if given, else retrieval
     EXHAUSTIVE = "exhaustive"  # every pair
+    RETRIEVAL = "retrieval"  # each image with its most similar images by the collection's own vocabulary
     SEQUENTIAL = "sequential"  # each image with the next `sequential_overlap` in name order: videos, walks
-    VOCABTREE = "vocabtree"  # the most similar images by a vocabulary tree (`vocab_tree_path`)
+    VOCABTREE = "vocabtree"  # the most similar images by the user's vocabulary tree (`vocab_tree_path`)
 
 
 @dataclass(kw_only=True)
@@ -48,6 +51,7 @@ class MatchingOptions:
     exhaustive_max_images: int = 60
     sequential_overlap: int = 10
     vocab_tree_path: str = ""
+    retrieval: RetrievalOptions = field(default_factory=RetrievalOptions)
     # COLMAP's defaults for matching and verification (verification with 4 px: our own robust F,
     # for the focal lengths, uses the tighter `fundamental.max_error`).
     max_num_matches: int = 32768
@@ -67,9 +71,19 @@ def resolve_strategy(options: MatchingOptions, num_images: int) -> Strategy:
         return Strategy.EXHAUSTIVE
     if options.vocab_tree_path:
         return Strategy.VOCABTREE
-    logger.warning("%d images: matching sequentially (name order, overlap %d); pass a vocabulary tree for "
-                   "unordered collections", num_images, options.sequential_overlap)
-    return Strategy.SEQUENTIAL
+    return Strategy.RETRIEVAL
+
+
+@dataclass
+class Matched:
+    """What the matching stage did: the strategy, and the vocabulary retrieval used (None without)."""
+
+    strategy: Strategy
+    vocabulary: retrieval.Vocabulary | None = None
+
+    def to_json(self) -> dict:
+        return {"strategy": self.strategy.value,
+                "vocabulary": None if self.vocabulary is None else self.vocabulary.to_json()}
 
 
 def _run_polled(call: Callable[[pycolmap.CancellationToken], None], db_path: Path, *, total: int | None,
@@ -129,11 +143,11 @@ def match(
     seed: int,
     on_progress: Callable[[int, int | None], None] | None = None,
     lock_timeout: float = 30.0,
-) -> Strategy:
-    """Match and geometrically verify the pairs that have no matches yet; return the strategy used.
+) -> Matched:
+    """Match and geometrically verify the pairs that have no matches yet; return what was done.
 
     ``on_progress(done, total)`` follows the matched pairs while the one matcher call runs (see the
-    module); ``total`` is None where the pairs are not known beforehand (sequential, vocabulary tree).
+    module); ``total`` is None where the pairs are not known beforehand (sequential, retrieval).
     The call runs under :func:`database.exclusive_use` and :func:`database.call_colmap` (waiting up to
     ``lock_timeout`` seconds for another run or program). The caller has checked the database.
     """
@@ -150,32 +164,38 @@ def match(
     verification.ransac.random_seed = int(seed)
     pycolmap.set_random_seed(int(seed))
     common = dict(matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu)
-    logger.info("matching %d images (%s)", len(names), strategy)
-    total = None
-    if strategy is Strategy.EXHAUSTIVE:
-        total = len(names) * (len(names) - 1) // 2
-
-        def call(token):
-            pycolmap.match_exhaustive(str(db_path), cancellation_token=token, **common)
-    elif strategy is Strategy.SEQUENTIAL:
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = options.sequential_overlap
-        pairing.quadratic_overlap = True
-        pairing.loop_detection = False  # needs a vocabulary tree
-        pairing.num_threads = num_threads
-
-        def call(token):
-            pycolmap.match_sequential(str(db_path), pairing_options=pairing, cancellation_token=token, **common)
-    else:
-        if not Path(options.vocab_tree_path).is_file():
-            raise FileNotFoundError(f"vocabulary tree file not found: {options.vocab_tree_path!r}")
-        pairing = pycolmap.VocabTreePairingOptions()
-        pairing.vocab_tree_path = str(options.vocab_tree_path)
-        pairing.num_threads = num_threads
-
-        def call(token):
-            pycolmap.match_vocabtree(str(db_path), pairing_options=pairing, cancellation_token=token, **common)
+    result, total = Matched(strategy), None
     with database.exclusive_use(db_path, lock_timeout):
+        if strategy is Strategy.EXHAUSTIVE:
+            total = len(names) * (len(names) - 1) // 2
+
+            def call(token):
+                pycolmap.match_exhaustive(str(db_path), cancellation_token=token, **common)
+        elif strategy is Strategy.SEQUENTIAL:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = options.sequential_overlap
+            pairing.quadratic_overlap = True
+            pairing.loop_detection = False  # needs a vocabulary tree
+            pairing.num_threads = num_threads
+
+            def call(token):
+                pycolmap.match_sequential(str(db_path), pairing_options=pairing, cancellation_token=token, **common)
+        else:
+            k = options.retrieval.num_neighbors
+            if strategy is Strategy.RETRIEVAL:
+                result.vocabulary = database.call_colmap(
+                    lambda: retrieval.ensure_vocabulary(db_path, options.retrieval, seed=seed, num_threads=num_threads),
+                    db_path, timeout=lock_timeout)
+                tree = result.vocabulary.path
+            elif not Path(options.vocab_tree_path).is_file():
+                raise FileNotFoundError(f"vocabulary tree file not found: {options.vocab_tree_path!r}")
+            else:
+                tree = options.vocab_tree_path
+            pairing = retrieval.pairing_options(tree, options.retrieval, num_images=k + 1, num_threads=num_threads)
+
+            def call(token):
+                pycolmap.match_vocabtree(str(db_path), pairing_options=pairing, cancellation_token=token, **common)
+        logger.info("matching %d images (%s)", len(names), strategy)
         database.call_colmap(lambda: _run_polled(call, db_path, total=total, on_progress=on_progress), db_path,
                              timeout=lock_timeout)
-    return strategy
+    return result

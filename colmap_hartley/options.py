@@ -23,6 +23,7 @@ from colmap_hartley.initial_pair import InitialPairOptions
 from colmap_hartley.mapping import MappingOptions
 from colmap_hartley.matching import MatchingOptions
 from colmap_hartley.radial import DistortionOptions
+from colmap_hartley.scenes import SceneOptions
 from colmap_hartley.selection import SelectionOptions
 from colmap_hartley.validation import OptionError, check_fields
 
@@ -33,6 +34,7 @@ __all__ = ["ConfigError", "InitOptions", "as_dict", "load_options"]
 class InitOptions:
     features: FeatureOptions = field(default_factory=FeatureOptions)
     matching: MatchingOptions = field(default_factory=MatchingOptions)
+    scenes: SceneOptions = field(default_factory=SceneOptions)
     fundamental: FundamentalOptions = field(default_factory=FundamentalOptions)
     distortion: DistortionOptions = field(default_factory=DistortionOptions)
     calibration: CalibrationOptions = field(default_factory=CalibrationOptions)

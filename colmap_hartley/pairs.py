@@ -14,6 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from colmap_hartley import fundamental, initial_pair, radial
+from colmap_hartley.parallel import PairMap
 
 if TYPE_CHECKING:
     from colmap_hartley.database import Snapshot
@@ -50,25 +51,41 @@ def verified_matches(snapshot: Snapshot, pm, kappa: dict[str, float] | None = No
     return x1, x2
 
 
-def estimate_pair(snapshot: Snapshot, pm, options: fundamental.FundamentalOptions, *, seed: int,
-                  kappa: dict[str, float] | None = None) -> PairGeometry | None:
-    """Robust F of one verified pair `pm` (a `database.PairMatches`), of its matches undistorted with
-    the images' `kappa` when given; None when it has too few matches or gives no F."""
-    if len(pm.matches) < options.min_matches:
-        return None
-    x1, x2 = verified_matches(snapshot, pm, kappa)
+def _fit(task: tuple) -> tuple | None:
+    """A pool task: (x1, x2, options, seed) -> (F, inlier mask, fit stats, homography ratio), or None."""
+    x1, x2, options, seed = task
     est = fundamental.estimate_fundamental(x1, x2, options, seed=seed)
     if not est.ok:
-        logger.debug("pair %s / %s: %s", pm.name1, pm.name2, est.status)
         return None
     m = est.inlier_mask
-    return PairGeometry(pm.name1, pm.name2, est.F, x1[m], x2[m], pm.matches[m, 0], pm.matches[m, 1], est.stats,
-                        initial_pair.homography_ratio(x1[m], x2[m], options.max_error))
+    return est.F, m, est.stats, initial_pair.homography_ratio(x1[m], x2[m], options.max_error)
 
 
 def estimate_pairs(snapshot: Snapshot, options: fundamental.FundamentalOptions, *, seed: int,
-                   progress: bool = False) -> list[PairGeometry]:
-    """Robust F of every verified pair of the snapshot (pairs that give none are left out)."""
-    out = (estimate_pair(snapshot, pm, options, seed=seed)
-           for pm in tqdm(snapshot.pairs, desc="pairs", unit="pair", disable=not progress))
+                   progress: bool = False, kappa: dict[str, float] | None = None,
+                   reuse: dict[tuple[str, str], PairGeometry] | None = None, pool: PairMap | None = None,
+                   desc: str = "pairs") -> list[PairGeometry]:
+    """Robust F of every verified pair of the snapshot with enough matches (pairs that give none are
+    left out), of the matches undistorted with the images' `kappa` when given. A pair with no lens on
+    either image takes its geometry from `reuse` when there. `pool` spreads the pairs over processes."""
+    pms = [pm for pm in snapshot.pairs if len(pm.matches) >= options.min_matches]
+    kept = {}
+    todo = []
+    for pm in pms:
+        if reuse is not None and not (kappa or {}).get(pm.name1) and not (kappa or {}).get(pm.name2):
+            kept[(pm.name1, pm.name2)] = reuse.get((pm.name1, pm.name2))
+        else:
+            todo.append(pm)
+    tasks = [(*verified_matches(snapshot, pm, kappa), options, seed) for pm in todo]
+    with tqdm(total=len(tasks), desc=desc, unit="pair", disable=not progress or not tasks) as bar:
+        fits = (pool or PairMap()).map(_fit, tasks, progress=lambda: bar.update(1))
+    for pm, (x1, x2, _, _), fit in zip(todo, tasks, fits):
+        if fit is None:
+            logger.debug("pair %s / %s: no fundamental matrix", pm.name1, pm.name2)
+            kept[(pm.name1, pm.name2)] = None
+            continue
+        F, m, stats, ratio = fit
+        kept[(pm.name1, pm.name2)] = PairGeometry(pm.name1, pm.name2, F, x1[m], x2[m], pm.matches[m, 0],
+                                                  pm.matches[m, 1], stats, ratio)
+    out = (kept[(pm.name1, pm.name2)] for pm in pms)
     return [g for g in out if g is not None]

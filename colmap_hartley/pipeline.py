@@ -6,6 +6,8 @@
   extract   SIFT for images that have none (`features`);
   match     matching and verification of pairs not matched yet (`matching`);
   read      the database read once into a snapshot (`database.Snapshot`);
+  split     the images grouped into scenes by their verified pairs (`scenes`); each scene runs the
+            stages below on its own images (in OUTPUT/scene<i> when there are several);
   pairs     robust F of every verified pair (`pairs`, `fundamental`);
   calibrate Hartley's focal lengths per pair, one per image or shared camera (`calibration`);
   seed      the initial pair, its pose from E = K2^T F K1 and its points (`initial_pair`);
@@ -20,6 +22,7 @@ pycolmap is reached only through `database`, `features`, `matching` and `mapping
 from __future__ import annotations
 
 import logging
+import re
 import shutil
 import time
 from collections.abc import Callable
@@ -33,6 +36,7 @@ from tqdm import tqdm
 from colmap_hartley import (
     calibration,
     database,
+    export,
     features,
     files,
     initial_pair,
@@ -40,10 +44,12 @@ from colmap_hartley import (
     mapping,
     matching,
     pairs,
+    scenes,
     selection,
 )
 from colmap_hartley.options import InitOptions, as_dict
-from colmap_hartley.report import REPORT_NAME, Report, build_report
+from colmap_hartley.parallel import PairMap
+from colmap_hartley.report import REPORT_NAME, CollectionReport, Report, build_report
 
 logger = logging.getLogger(__name__)
 
@@ -68,11 +74,16 @@ class Timings:
         logger.info("stage %s", name)
         try:
             yield
-        finally:
-            self.stages[name] = round(time.perf_counter() - t0, 3)
-            self.cpu[name] = round(time.process_time() - c0, 3)
+        finally:  # a stage run once per scene adds up
+            self.stages[name] = round(self.stages.get(name, 0.0) + time.perf_counter() - t0, 3)
+            self.cpu[name] = round(self.cpu.get(name, 0.0) + time.process_time() - c0, 3)
 
-    def set_on(self, report: Report) -> None:
+    def add(self, other: Timings) -> None:
+        for mine, theirs in ((self.stages, other.stages), (self.cpu, other.cpu)):
+            for name, seconds in theirs.items():
+                mine[name] = round(mine.get(name, 0.0) + seconds, 3)
+
+    def set_on(self, report: Report | CollectionReport) -> None:
         report.timings_s = {**self.stages, "total": round(time.perf_counter() - self.start[0], 3)}
         report.cpu_s = {**self.cpu, "total": round(time.process_time() - self.start[1], 3)}
 
@@ -117,8 +128,11 @@ def prepare_output(output: Path, overwrite: bool) -> None:
     check_output(output, overwrite)
     if output.is_dir():
         for child in output.iterdir():  # only what a run writes
-            if child.is_dir() and (child.name in ("init", "sparse") or child.name.startswith("sparse-try")):
+            if child.is_dir() and (child.name in ("init", "sparse") or child.name.startswith("sparse-try")
+                                   or re.fullmatch(r"scene\d+", child.name)):
                 shutil.rmtree(child)
+            elif child.is_file() and child.name in ("points.ply", "points.png", "scenes.png"):
+                child.unlink()
         files.remove_stale_temporaries(output)
     files.make_dirs(output, what="the output folder")
     files.write_text(output / MARKER_NAME, "written by colmap-hartley init; its outputs here may be replaced\n",
@@ -163,7 +177,7 @@ def extract(db_path: Path, image_path: Path, options: InitOptions, progress: boo
     return result
 
 
-def match(db_path: Path, options: InitOptions, progress: bool) -> matching.Strategy:
+def match(db_path: Path, options: InitOptions, progress: bool) -> matching.Matched:
     with _progress("matching", "pair", progress) as advance:
         return matching.match(db_path, options.matching, num_threads=options.num_threads, seed=options.seed,
                               on_progress=advance, lock_timeout=options.lock_timeout)
@@ -184,8 +198,9 @@ def read(db_path: Path, options: InitOptions) -> database.Snapshot:
     return snap
 
 
-def estimate_pairs(snap: database.Snapshot, options: InitOptions, progress: bool) -> list[pairs.PairGeometry]:
-    out = pairs.estimate_pairs(snap, options.fundamental, seed=options.seed, progress=progress)
+def estimate_pairs(snap: database.Snapshot, options: InitOptions, progress: bool,
+                   pool: PairMap | None = None) -> list[pairs.PairGeometry]:
+    out = pairs.estimate_pairs(snap, options.fundamental, seed=options.seed, progress=progress, pool=pool)
     if not out:
         raise InitError("no pair has a usable fundamental matrix (too few consistent matches)")
     return out
@@ -207,10 +222,10 @@ def image_inputs(images: dict[str, database.ImageRecord]) -> dict[str, calibrati
 
 def calibrate(snap: database.Snapshot, observed: list[pairs.PairGeometry],
               images_in: dict[str, calibration.ImageInput], options: InitOptions,
-              progress: bool) -> lens.LensCalibration:
+              progress: bool, pool: PairMap | None = None) -> lens.LensCalibration:
     """Distortion per image (for radial camera models), then the focal lengths (`lens`)."""
     result = lens.calibrate(snap, observed, images_in, options.calibration, options.fundamental,
-                            options.distortion, seed=options.seed, progress=progress)
+                            options.distortion, seed=options.seed, progress=progress, pool=pool)
     calib = result.calibration
     unknown = sorted(n for n, f in calib.images.items() if f.focal is None)
     if unknown:
@@ -303,15 +318,17 @@ def _write_split(db_path: Path, model: pycolmap.Reconstruction) -> pycolmap.Reco
 
 
 def select(db_path: Path, output: Path, result: mapping.MappingResult, options: InitOptions,
-           num_images: int) -> selection.Selection | None:
+           names: list[str], restrict: bool = False) -> selection.Selection | None:
     """After mapping: split shared cameras and free principal points where the data ask for it, on the
-    largest model (`selection`), which is rewritten in OUTPUT/sparse/<i>. None when not run."""
+    largest model (`selection`), which is rewritten in OUTPUT/sparse/<i>. None when not run. `names`:
+    the scene's images (with `restrict`, the only ones the mapper may add)."""
     best = result.best
-    if not options.selection.enabled or best is None or num_images < 3:
+    if not options.selection.enabled or best is None or len(names) < 3:
         return None
     index = next(i for i, m in result.models.items() if m is best)
     sel = selection.select_model(best, options.selection, num_threads=options.num_threads, seed=options.seed,
-                                 write_split=lambda m: _write_split(db_path, m), db_path=db_path)
+                                 write_split=lambda m: _write_split(db_path, m), db_path=db_path,
+                                 image_names=names if restrict else ())
     for d in sel.decisions:
         logger.info("model selection, %s: %s (%s)", d.what, d.choice, d.why)
     result.models[index] = sel.model
@@ -319,103 +336,196 @@ def select(db_path: Path, output: Path, result: mapping.MappingResult, options: 
     return sel
 
 
-def export_model(rec: pycolmap.Reconstruction, output: Path, options: InitOptions) -> dict:
-    from colmap_hartley import export
-
+def export_model(rec: pycolmap.Reconstruction, output: Path, options: InitOptions, caption: list[str] = (),
+                 worker: export.RenderWorker | None = None) -> dict:
+    """points.ply and points.png (with `caption` lines written on it) of the model."""
     out = {"ply": str(output / "points.ply"), "num_points": export.write_ply(rec, output / "points.ply")}
     if options.export.render:
         png = output / "points.png"
-        export.render_png(rec, png, width=options.export.width, height=options.export.height)
+        export.render_png(rec, png, width=options.export.width, height=options.export.height, caption=caption,
+                          worker=worker)
         out["png"] = str(png) if png.exists() else None
     return out
 
 
-# ------------------------------------------------------------------------------------- entry points
+def split(db_path: Path, snap: database.Snapshot, options: InitOptions) -> scenes.SceneSplit:
+    """The images grouped into scenes by their verified pairs (`scenes`); InitError when no group
+    can make a model."""
+    names = sorted(snap.images)
+    links = [scenes.Link(*row) for row in database.read_pair_graph(db_path)]
+    if not options.scenes.enabled or not links:
+        # Without two-view geometries (matches imported unverified), COLMAP's mapper sees the database whole.
+        return scenes.SceneSplit([scenes.Scene(names, len(snap.pairs), 0)], {})
+    result = scenes.split_scenes(names, links, options.scenes,
+                                 num_keypoints={n: len(k) for n, k in snap.keypoints.items()})
+    for name, why in result.left_out.items():
+        logger.warning("left out %s: %s", name, why)
+    for link in result.rejected_links:
+        logger.warning("not followed: %s", link["why"])
+    if not result.scenes:
+        reasons = "; ".join(f"{n}: {w}" for n, w in list(result.left_out.items())[:3])
+        raise InitError(f"no two images share enough verified matches to make a model ({reasons})")
+    if len(result.scenes) > 1:
+        logger.info("%d scenes: %s", len(result.scenes), ", ".join(f"{len(s.images)} images" for s in result.scenes))
+    return result
 
 
-@dataclass
-class _Calibrated:
-    """What the stages up to the seed give."""
+def _caption(scene: int, num_scenes: int, rec: pycolmap.Reconstruction, names: list[str],
+             left_out: dict[str, str]) -> list[str]:
+    """What points.png says: the scene, its photos and what was registered; the photos left out."""
+    head = f"scene {scene} of {num_scenes}: " if num_scenes > 1 else ""
+    registered = sorted(im.name for im in rec.images.values() if im.has_pose)
+    lines = [f"{head}{len(registered)} of {len(names)} photos registered, {rec.num_points3D()} points",
+             "photos: " + _name_list(registered)]
+    missing = sorted(set(names) - set(registered))
+    if missing:
+        lines.append("not registered: " + _name_list(missing))
+    if left_out:
+        lines.append(f"in no scene ({len(left_out)}, see report.json): " + _name_list(sorted(left_out)))
+    return lines
 
-    backup: Path | None
-    snap: database.Snapshot
-    lens: lens.LensCalibration
-    images_in: dict[str, calibration.ImageInput]
-    seed: initial_pair.SeedChoice
 
-    @property
-    def calib(self) -> calibration.Calibration:
-        return self.lens.calibration
+def _name_list(names: list[str], limit: int = 8) -> str:
+    shown = ", ".join(names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
 
 
-def _up_to_seed(db_path: Path, image_path: Path | None, output: Path, options: InitOptions,
-                overwrite: bool, progress: bool, timings: Timings) -> _Calibrated:
-    with timings.stage("prepare"):
-        check_output(output, overwrite)  # everything that can refuse the run comes before any write
-        backup = prepare_database(db_path, image_path, options.lock_timeout)
-        prepare_output(output, overwrite)
-    if image_path is not None:
-        with timings.stage("extract"):
-            extract(db_path, image_path, options, progress)
-        with timings.stage("match"):
-            match(db_path, options, progress)
-    with timings.stage("read"):
-        snap = read(db_path, options)
+def _scene(db_path: Path, image_path: Path | None, folder: Path, snap: database.Snapshot, options: InitOptions,
+           progress: bool, timings: Timings, *, reconstruct: bool, restrict: bool,
+           caption: Callable[[pycolmap.Reconstruction], list[str]], worker: export.RenderWorker | None,
+           pool: PairMap) -> Report:
+    """The stages of one scene (`snap` holds its images only), its outputs in `folder`; its report."""
     with timings.stage("pairs"):
-        observed = estimate_pairs(snap, options, progress)
+        observed = estimate_pairs(snap, options, progress, pool)
     with timings.stage("calibrate"):
         images_in = image_inputs(snap.images)
-        result = calibrate(snap, observed, images_in, options, progress)
+        lens_result = calibrate(snap, observed, images_in, options, progress, pool)
+        calib = lens_result.calibration
     with timings.stage("seed"):
-        seed = choose_seed(result.geometries, result.calibration, images_in, options)
-    return _Calibrated(backup, snap, result, images_in, seed)
-
-
-def _report(db_path: Path, output: Path, c: _Calibrated, images: dict, model_summaries: dict,
-            options: InitOptions, chosen: selection.Selection | None = None) -> Report:
-    return build_report(database=db_path, backup=c.backup, output=output, images=images, lens=c.lens,
-                        seed=c.seed, model_summaries=model_summaries, options=as_dict(options), selection=chosen)
-
-
-def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bool, progress: bool, *,
-         reconstruct: bool) -> Report:
-    options = options or InitOptions()
-    db_path, output = Path(db_path), Path(output)
-    image_path = Path(image_path) if image_path is not None else None
-    timings = Timings()
-    c = _up_to_seed(db_path, image_path, output, options, overwrite, progress, timings)
+        seed = choose_seed(lens_result.geometries, calib, images_in, options)
     with timings.stage("write"):
-        images = write_calibration(db_path, c.lens, options)
-        rec = build_seed_model(db_path, c.snap, images, c.seed, c.calib, c.images_in, output,
+        written = write_calibration(db_path, lens_result, options)
+        images = {n: written[n] for n in snap.images}
+        rec = build_seed_model(db_path, snap, images, seed, calib, images_in, folder,
                                options) if reconstruct else None
     result, chosen = mapping.MappingResult({}), None
     if reconstruct:
         with timings.stage("map"):
             result = mapping.run_mapping(db_path, image_path if image_path is not None else db_path.parent,
-                                         output, rec, images, options.mapping, num_threads=options.num_threads,
-                                         seed=options.seed, progress=progress, lock_timeout=options.lock_timeout)
+                                         folder, rec, images, options.mapping, num_threads=options.num_threads,
+                                         seed=options.seed, progress=progress, lock_timeout=options.lock_timeout,
+                                         restrict=restrict)
         with timings.stage("select"):
-            chosen = select(db_path, output, result, options, len(images))
+            chosen = select(db_path, folder, result, options, sorted(images), restrict)
             if chosen is not None:
-                images = database.read_images(db_path)
+                written = database.read_images(db_path)
+                images = {n: written[n] for n in snap.images}
     with timings.stage("export"):
-        report = _report(db_path, output, c, images,
-                         {i: mapping.model_summary(m) for i, m in result.models.items()}, options, chosen)
+        summaries = {i: mapping.model_summary(m) for i, m in result.models.items()}
+        report = build_report(database=db_path, backup=None, output=folder, images=images, lens=lens_result,
+                              seed=seed, model_summaries=summaries, options=as_dict(options), selection=chosen)
         if result.best is not None:
-            report.export = export_model(result.best, output, options)
-    timings.set_on(report)
-    report.write(output)
+            report.export = export_model(result.best, folder, options, caption(result.best), worker)
     return report
 
 
+def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bool, progress: bool, *,
+         reconstruct: bool) -> Report | CollectionReport:
+    options = options or InitOptions()
+    db_path, output = Path(db_path), Path(output)
+    image_path = Path(image_path) if image_path is not None else None
+    timings = Timings()
+    with timings.stage("prepare"):
+        check_output(output, overwrite)  # everything that can refuse the run comes before any write
+        backup = prepare_database(db_path, image_path, options.lock_timeout)
+        prepare_output(output, overwrite)
+    # The renderer starts now and waits: its start overlaps with the stages before the export.
+    worker = export.RenderWorker(options.export.width, options.export.height) \
+        if reconstruct and options.export.render else None
+    pool = PairMap(options.num_threads)
+    try:
+        return _stages(db_path, image_path, output, options, progress, timings, backup, worker, pool,
+                       reconstruct=reconstruct)
+    finally:
+        pool.close()
+        if worker is not None:
+            worker.close()
+
+
+def _stages(db_path: Path, image_path: Path | None, output: Path, options: InitOptions, progress: bool,
+            timings: Timings, backup: Path | None, worker: export.RenderWorker | None, pool: PairMap, *,
+            reconstruct: bool) -> Report | CollectionReport:
+    matched = None
+    if image_path is not None:
+        with timings.stage("extract"):
+            extract(db_path, image_path, options, progress)
+        with timings.stage("match"):
+            matched = match(db_path, options, progress)
+    with timings.stage("read"):
+        snap = read(db_path, options)
+    with timings.stage("split"):
+        groups = split(db_path, snap, options)
+    num_scenes = len(groups.scenes)
+    reports: list[Report | None] = []
+    failures: dict[int, str] = {}
+    for i, scene in enumerate(groups.scenes):
+        folder = output if num_scenes == 1 else files.make_dirs(output / f"scene{i}", what="the scene's folder")
+        if num_scenes > 1:
+            logger.info("scene %d of %d: %d images, outputs in %s", i, num_scenes, len(scene.images), folder)
+        scene_timings = Timings()
+
+        def caption(rec, i=i, scene=scene):
+            return _caption(i, num_scenes, rec, scene.images, groups.left_out)
+
+        try:
+            report = _scene(db_path, image_path, folder, snap.subset(scene.images), options, progress, scene_timings,
+                            reconstruct=reconstruct, restrict=len(scene.images) < len(snap.images), caption=caption,
+                            worker=worker, pool=pool)
+        except InitError as exc:
+            if num_scenes == 1:
+                raise
+            logger.warning("scene %d gives no model: %s", i, exc)
+            failures[i] = str(exc)
+            reports.append(None)
+            continue
+        finally:
+            timings.add(scene_timings)
+        report.backup = None if backup is None else str(backup)
+        report.matching = None if matched is None else matched.to_json()
+        if num_scenes == 1:
+            report.split = groups
+            timings.set_on(report)
+            report.write(output)
+            return report
+        report.scene = i
+        scene_timings.set_on(report)
+        report.write(folder)
+        reports.append(report)
+    if not any(reports):
+        raise InitError("no scene gives a model: " + "; ".join(f"scene {i}: {w}" for i, w in failures.items()))
+    collection = CollectionReport(database=str(db_path), backup=None if backup is None else str(backup),
+                                  output=str(output), split=groups, scenes=reports, failures=failures,
+                                  matching=None if matched is None else matched.to_json(), options=as_dict(options))
+    pngs = [Path(r.export["png"]) for r in reports if r is not None and (r.export or {}).get("png")]
+    if pngs:
+        overview = export.tile_pngs(pngs, output / "scenes.png")
+        collection.export = {"png": None if overview is None else str(overview)}
+    timings.set_on(collection)
+    collection.write(output)
+    return collection
+
+
 def init(db_path: str | Path, *, image_path: str | Path | None = None, output: str | Path = "hartley",
-         options: InitOptions | None = None, overwrite: bool = False, progress: bool = True) -> Report:
-    """Run the whole stage; returns the report (also written to OUTPUT/report.json)."""
+         options: InitOptions | None = None, overwrite: bool = False, progress: bool = True
+         ) -> Report | CollectionReport:
+    """Run the whole stage; returns the report (also written to OUTPUT/report.json): a `Report` when
+    the images make one scene, else a `CollectionReport` over the scenes (each in OUTPUT/scene<i>)."""
     return _run(db_path, image_path, output, options, overwrite, progress, reconstruct=True)
 
 
 def calibrate_only(db_path: str | Path, *, image_path: str | Path | None = None, output: str | Path = "hartley",
-                   options: InitOptions | None = None, overwrite: bool = False, progress: bool = True) -> Report:
+                   options: InitOptions | None = None, overwrite: bool = False, progress: bool = True
+                   ) -> Report | CollectionReport:
     """The stages up to writing the focal lengths (and shared cameras) into the database, and the
     report: for COLMAP's or GLOMAP's own mapper, or hloc, to continue from the database."""
     return _run(db_path, image_path, output, options, overwrite, progress, reconstruct=False)

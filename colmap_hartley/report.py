@@ -20,10 +20,12 @@ from colmap_hartley.initial_pair import SeedChoice
 from colmap_hartley.lens import ImageLens, LensCalibration
 from colmap_hartley.principal import PrincipalPointPrior
 from colmap_hartley.radial import PairDistortion
+from colmap_hartley.scenes import SceneSplit
 from colmap_hartley.selection import Selection
 from colmap_hartley.statuses import describe
 
-__all__ = ["ImageSummary", "PairSummary", "Report", "build_report", "format_summary", "write_json"]
+__all__ = ["CollectionReport", "ImageSummary", "PairSummary", "Report", "build_report", "format_summary",
+           "write_json"]
 
 REPORT_NAME = "report.json"
 
@@ -127,6 +129,9 @@ class Report:
     cpu_s: dict[str, float] = field(default_factory=dict)  # process CPU time (all threads) per stage
     truth_focal: dict[str, float] | None = None  # the demo's true focal lengths
     selection: Selection | None = None  # the model selection after mapping (None: not run)
+    matching: dict | None = None  # what the matching stage did (None: it did not run)
+    split: SceneSplit | None = None  # the collection's scenes, when this is its only one
+    scene: int | None = None  # this scene's index, in a collection of several
 
     @property
     def focal_recovered(self) -> bool:
@@ -152,6 +157,11 @@ class Report:
             "mean_reprojection_error": self.mean_reprojection_error,
             "options": self.options,
         }
+        if self.scene is not None:
+            out["scene"] = self.scene
+        out["matching"] = self.matching
+        if self.split is not None:
+            out.update(_split_json(self.split, [{"folder": "."}]))
         out["model_selection"] = None if self.selection is None else self.selection.to_json()
         if self.export is not None:
             out["export"] = self.export
@@ -163,6 +173,77 @@ class Report:
 
     def write(self, output: Path) -> Path:
         """OUTPUT/report.json, replaced atomically."""
+        return write_json(Path(output) / REPORT_NAME, self.to_json())
+
+
+def _split_json(split: SceneSplit, per_scene: list[dict]) -> dict:
+    return {"scenes": [{"scene": i, **extra, **scene.to_json()} for i, (scene, extra) in
+                       enumerate(zip(split.scenes, per_scene))],
+            "left_out": split.left_out, "rejected_links": split.rejected_links}
+
+
+@dataclass
+class CollectionReport:
+    """The report of a collection of several scenes: each scene's own `Report` (written to
+    OUTPUT/scene<i>/report.json), which images went where and which were left out, and why."""
+
+    database: str
+    backup: str | None
+    output: str
+    split: SceneSplit
+    scenes: list[Report | None]  # per scene of `split`; None where the scene gave no model
+    failures: dict[int, str]  # scene index -> why it gave no model
+    matching: dict | None
+    options: dict
+    export: dict | None = None
+    timings_s: dict[str, float] = field(default_factory=dict)
+    cpu_s: dict[str, float] = field(default_factory=dict)
+    truth_focal: dict[str, float] | None = None
+
+    @property
+    def images(self) -> dict[str, ImageSummary]:
+        """Every image of every scene."""
+        return {n: im for r in self.scenes if r is not None for n, im in r.images.items()}
+
+    @property
+    def registered_images(self) -> int:
+        """Registered images, summed over the scenes' largest models."""
+        return sum(r.registered_images for r in self.scenes if r is not None)
+
+    @property
+    def num_images(self) -> int:
+        return sum(len(s.images) for s in self.split.scenes) + len(self.split.left_out)
+
+    @property
+    def focal_recovered(self) -> bool:
+        return any(r.focal_recovered for r in self.scenes if r is not None)
+
+    def to_json(self) -> dict:
+        per_scene = []
+        for i, r in enumerate(self.scenes):
+            folder = f"scene{i}"
+            if r is None:
+                per_scene.append({"folder": folder, "report": None, "failure": self.failures.get(i)})
+                continue
+            j = r.to_json()
+            per_scene.append({"folder": folder, "report": f"{folder}/{REPORT_NAME}", "failure": None,
+                              **{k: j[k] for k in ("registered_images", "num_images", "points3D",
+                                                   "mean_reprojection_error", "initial_pair")}})
+        images = {n: {"scene": i, **im.to_json()} for i, r in enumerate(self.scenes) if r is not None
+                  for n, im in r.images.items()}
+        out = {"database": self.database, "backup": self.backup, "output": self.output, "matching": self.matching,
+               **_split_json(self.split, per_scene), "images": images,
+               "registered_images": self.registered_images, "num_images": self.num_images,
+               "points3D": sum(r.points3D for r in self.scenes if r is not None), "options": self.options}
+        if self.export is not None:
+            out["export"] = self.export
+        out["timings_s"] = self.timings_s
+        out["cpu_s"] = self.cpu_s
+        if self.truth_focal is not None:
+            out["truth_focal"] = self.truth_focal
+        return out
+
+    def write(self, output: Path) -> Path:
         return write_json(Path(output) / REPORT_NAME, self.to_json())
 
 
@@ -215,9 +296,40 @@ def _fmt(v, spec="{:.1f}"):
     return "-" if v is None else spec.format(v)
 
 
-def format_summary(report: Report) -> str:
+def format_summary(report: Report | CollectionReport) -> str:
     """The readable account printed at the end of a run (with the demo's truth when it has one)."""
-    truth = report.truth_focal
+    if isinstance(report, Report):
+        lines = _scene_lines(report)
+        split = report.split
+    else:
+        lines, split = [], report.split
+        for i, r in enumerate(report.scenes):
+            n = len(split.scenes[i].images)
+            if r is None:
+                lines.append(f"scene {i} ({n} images): no model: {report.failures.get(i)}")
+                continue
+            lines += [f"scene {i} ({n} images, {Path(r.output).name}/):",
+                      *("  " + ln for ln in _scene_lines(r, truth=report.truth_focal))]
+    if split is not None:
+        for name, why in sorted(split.left_out.items()):
+            lines.append(f"left out {name}: {why}")
+        for link in split.rejected_links:
+            lines.append(f"not followed: {link['why']}")
+    lines.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in report.timings_s.items()))
+    if isinstance(report, Report):
+        exp = report.export or {}
+        lines.append(f"wrote {report.output}/sparse/, report.json" + (", points.ply" if exp.get("ply") else "")
+                     + (", points.png" if exp.get("png") else ""))
+    else:
+        lines.append(f"wrote {report.output}/scene<i>/ (sparse/, report.json, points.ply, points.png) and "
+                     f"{report.output}/report.json")
+    if report.backup:
+        lines.append(f"database backup: {report.backup}")
+    return "\n".join(lines)
+
+
+def _scene_lines(report: Report, truth: dict[str, float] | None = None) -> list[str]:
+    truth = truth or report.truth_focal
     lines = []
     head = f"{'image':<24} {'focal_init':>10} {'sigma':>6} {'focal_final':>11}  status"
     if truth:
@@ -249,11 +361,4 @@ def format_summary(report: Report) -> str:
                      f"triangulation angle {s.median_angle_deg:.1f} deg)")
     lines.append(f"registered {report.registered_images}/{report.num_images} images, {report.points3D} points, "
                  f"mean reprojection error {_fmt(report.mean_reprojection_error, '{:.2f}')} px")
-    lines.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in report.timings_s.items()))
-    exp = report.export or {}
-    lines.append(f"wrote {report.output}/sparse/, report.json" + (", points.ply" if exp.get("ply") else "")
-                 + (", points.png" if exp.get("png") else ""))
-    if report.backup:
-        lines.append(f"database backup: {report.backup}")
-    return "\n".join(lines)
-
+    return lines

@@ -41,13 +41,13 @@ import logging
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
 import pycolmap
-from scipy import stats
+from scipy.special import fdtrc  # F's survival function (scipy.stats costs 0.3 s to import)
 
 from colmap_hartley.validation import check_fields
 
@@ -439,7 +439,7 @@ def nested_test(small: Fit, large: Fit, *, alpha: float = 1e-3) -> dict:
     s2 = large.rss / dof
     drss = small.rss - large.rss
     F = (drss / q) / s2
-    p = float(stats.f.sf(F, q, dof)) if F > 0 else 1.0
+    p = float(fdtrc(q, dof, F)) if F > 0 else 1.0
     chi2 = drss / s2
     delta_bic = chi2 - q * math.log(2 * n)
     return {"extra_params": q, "observations": n, "dof": dof, "sigma_px": math.sqrt(s2),
@@ -677,20 +677,21 @@ class Selection:
 
 def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num_threads: int, seed: int,
                  write_split: Callable[[pycolmap.Reconstruction], pycolmap.Reconstruction],
-                 db_path: str | os.PathLike[str]) -> Selection:
+                 db_path: str | os.PathLike[str], image_names: Iterable[str] = ()) -> Selection:
     """The whole step: (a) camera sharing, then (b) principal points, each tested on the model's
     observations as they are. After a split, `write_split(model)` writes the new cameras into the
     database and returns the model with the database's camera ids; a changed model is handed back to
     COLMAP's mapper (`mapper_refinement`: images not registered yet, re-triangulation, global BA,
     filtering), with the principal points held where (b) put them, and bundle-adjusted once more
-    with the chosen freedoms."""
+    with the chosen freedoms. `image_names` (default: all) are the images the mapper may register."""
     t0 = time.perf_counter()
+    image_names = list(image_names)
     obs = observations(rec)
     fit, decisions = select_cameras(rec, options, num_threads=num_threads, obs=obs)
     out = Selection(fit.rec, list(decisions))
     if any(d.choice is Choice.SPLIT for d in decisions):
         cur, rep = mapper_refinement(write_split(fit.rec), db_path, refine_principal_point=False,
-                                     num_threads=num_threads, seed=seed)
+                                     num_threads=num_threads, seed=seed, image_names=image_names)
         out.mapper.append({"stage": "cameras split", **rep})
         obs = observations(cur)
         fit = refine(cur, "pp at centre", obs=obs, options=options, num_threads=num_threads)
@@ -699,7 +700,7 @@ def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
     out.model = fit.rec
     if dpp.freed:
         cur, rep = mapper_refinement(fit.rec, db_path, refine_principal_point=False, num_threads=num_threads,
-                                     seed=seed)
+                                     seed=seed, image_names=image_names)
         out.mapper.append({"stage": "principal points freed", **rep})
         out.model = refine(cur, "final", obs=observations(cur), refine_pp=set(dpp.freed), options=options,
                            num_threads=num_threads, covariance=False).rec
@@ -711,12 +712,13 @@ def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
 
 
 def mapper_refinement(rec: pycolmap.Reconstruction, db_path, *, pipeline_options=None, register: bool = True,
-                      refine_principal_point: bool | None = None, num_threads: int = 1, seed: int = 0
-                      ) -> tuple[pycolmap.Reconstruction, dict]:
+                      refine_principal_point: bool | None = None, num_threads: int = 1, seed: int = 0,
+                      image_names: Iterable[str] = ()) -> tuple[pycolmap.Reconstruction, dict]:
     """What COLMAP's mapper does after its last image, on a model whose cameras changed: complete
     and merge tracks, re-triangulate, global BA and point filtering until the observations settle
-    (`IncrementalMapper.iterative_global_refinement`); with `register`, images of the database
-    that are not in the model yet are registered first (as the incremental mapper would).
+    (`IncrementalMapper.iterative_global_refinement`); with `register`, images of the database (of
+    `image_names` when given: one scene) that are not in the model yet are registered first (as
+    the incremental mapper would).
 
     `rec` must use the database's camera, rig, frame and image ids (see `split_cameras`,
     `new_camera_ids`). `pipeline_options` is an `IncrementalPipelineOptions` (defaults: COLMAP's,
@@ -740,6 +742,7 @@ def mapper_refinement(rec: pycolmap.Reconstruction, db_path, *, pipeline_options
     with pycolmap.Database.open(str(os.fspath(db_path))) as db:
         copt = pycolmap.DatabaseCacheOptions()
         copt.min_num_matches = o.min_num_matches
+        copt.image_names = set(image_names) or set(o.image_names)
         cache = pycolmap.DatabaseCache.create(db, copt)
     mapper = pycolmap.IncrementalMapper(cache)
     mapper.begin_reconstruction(rec)

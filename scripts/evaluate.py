@@ -57,7 +57,7 @@ import pycolmap  # noqa: E402
 
 from colmap_hartley import database, features, mapping, matching, pipeline  # noqa: E402
 from colmap_hartley.calibration import FocalStatus  # noqa: E402
-from colmap_hartley.options import load_options  # noqa: E402
+from colmap_hartley.options import as_dict, load_options  # noqa: E402
 from colmap_hartley.statuses import describe  # noqa: E402
 
 logger = logging.getLogger("evaluate")
@@ -199,7 +199,8 @@ def build_shared_db(s: ImageSet, work: Path, reuse: bool, first_octave: int | No
     (``first_octave`` overrides the pipeline's "auto", e.g. -1 for COLMAP's own default)."""
     opts = load_options(overrides=None if first_octave is None else {"features": {"first_octave": first_octave}})
     fo, mo = opts.features, opts.matching
-    key = {"names": s.names, "features": vars(fo), "matching": vars(mo), "threads": NUM_THREADS,
+    plain = as_dict(opts)
+    key = {"names": s.names, "features": plain["features"], "matching": plain["matching"], "threads": NUM_THREADS,
            "extraction_threads": EXTRACTION_THREADS, "seed": SEED}
     db = work / "features.db"
     meta = work / "features.json"

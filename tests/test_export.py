@@ -114,6 +114,35 @@ def test_render_png_failure_is_a_warning(synthetic_model, tmp_path, caplog, monk
     assert "no PNG written" in caplog.text
 
 
+def test_render_worker_draws_what_a_one_shot_child_draws(synthetic_model, tmp_path, caplog) -> None:
+    """The worker started early gives the same picture (and caption) as a fresh child, renders
+    several pictures with one renderer, and a dead worker leaves the job to the one-shot children."""
+    caption = ["scene 0 of 2: 8 of 8 photos registered", "photos: a.jpg, b.jpg"]
+    one_shot = tmp_path / "one.png"
+    expected = _render_or_skip(synthetic_model, one_shot, caplog, width=320, height=240)
+    export.render_png(synthetic_model, one_shot, width=320, height=240, caption=caption)
+    expected = cv2.imread(str(one_shot))
+    worker = export.RenderWorker(320, 240)
+    try:
+        for i in range(2):
+            path = tmp_path / f"worker{i}.png"
+            export.render_png(synthetic_model, path, width=320, height=240, caption=caption, worker=worker)
+            image = cv2.imread(str(path))
+            assert image.shape == expected.shape
+            assert np.mean(np.abs(image.astype(int) - expected.astype(int)) > 8) < 0.01
+            assert worker.proc.poll() is None
+        worker.proc.kill()
+        worker.proc.wait()
+        export.render_png(synthetic_model, tmp_path / "after.png", width=320, height=240, worker=worker)
+        after = cv2.imread(str(tmp_path / "after.png"))
+        assert after.shape == (240, 320, 3) and after.min() != after.max()
+    finally:
+        worker.close()
+    # the caption is on the picture: dark text on the light band at the bottom
+    band = expected[-30:]
+    assert (band.min(axis=2) < 100).sum() > 200
+
+
 def test_render_png_rejects_unknown_backend(synthetic_model, tmp_path) -> None:
     with pytest.raises(ValueError, match="Unknown rendering backend"):
         export.render_png(synthetic_model, tmp_path / "x.png", backends=("vulkan",))

@@ -1,0 +1,195 @@
+"""A map over image pairs, spread over processes.
+
+The per-pair work (a pair's robust F, its lens, the focal's sensitivity to the lens) is numpy and
+OpenCV on a few thousand matches, independent from pair to pair: a map. It runs on `workers` child
+processes (``python -m colmap_hartley.parallel``) that take pickled chunks of tasks on stdin and
+answer on stdout. Own children rather than `multiprocessing`: "spawn" re-runs the caller's main
+script in every worker (a user's script without a ``__main__`` guard would start over), and "fork"
+would inherit pycolmap's and OpenCV's threads. Each child uses one OpenCV and one BLAS thread, so
+`workers` children use `workers` cores. Every task carries its own inputs and seed: the results
+are those of the serial map, in order.
+
+A child's start costs about half a second of imports; maps of fewer than `min_tasks` tasks, and
+every map with one worker, run in this process. A child that dies leaves its chunk to this process.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import pickle
+import queue
+import subprocess
+import sys
+import threading
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["PairMap"]
+
+_ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+_HEADER = 8  # bytes of a message's length
+
+
+def _send(stream, obj) -> None:
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    stream.write(len(data).to_bytes(_HEADER, "little"))
+    stream.write(data)
+    stream.flush()
+
+
+def _read(stream) -> bytes:
+    header = stream.read(_HEADER)
+    if len(header) < _HEADER:
+        raise EOFError("the worker closed its output")
+    size = int.from_bytes(header, "little")
+    data = stream.read(size)
+    if len(data) < size:
+        raise EOFError("the worker's message was cut off")
+    return data
+
+
+def _receive(stream) -> Any:
+    return pickle.loads(_read(stream))
+
+
+class _Worker:
+    def __init__(self):
+        env = dict(os.environ, **{name: "1" for name in _ONE_THREAD})
+        # This package (from a checkout too) and whatever the caller can import: the tasks' functions.
+        paths = [str(Path(__file__).resolve().parents[1]), *(p for p in sys.path if p)]
+        env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
+        self.proc = subprocess.Popen([sys.executable, "-m", "colmap_hartley.parallel"], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, env=env)
+
+    def run(self, fn: Callable, chunk: list) -> list:
+        _send(self.proc.stdin, (fn, chunk))
+        ok, value = _receive(self.proc.stdout)
+        if not ok:
+            raise RuntimeError(f"a per-pair task failed in a worker: {value}")
+        return value
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.proc.stdin.close()
+                self.proc.wait(timeout=5)
+            except (OSError, subprocess.TimeoutExpired):
+                self.proc.kill()
+                self.proc.wait()
+
+
+class PairMap:
+    """``map(fn, tasks)``: ``[fn(t) for t in tasks]``, over `workers` processes when worth it. Use as a
+    context manager (or call `close`) to end the children."""
+
+    def __init__(self, workers: int = 1, *, min_tasks: int = 48):
+        self.workers = max(1, int(workers))
+        self.min_tasks = min_tasks
+        self._children: list[_Worker] = []
+
+    def __enter__(self) -> PairMap:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def map(self, fn: Callable, tasks: Iterable, *, progress: Callable[[], None] | None = None) -> list:
+        """`fn` (a module-level function) over `tasks`, in order; `progress()` after each result."""
+        tasks = tasks if isinstance(tasks, Sequence) else list(tasks)
+        if self.workers == 1 or len(tasks) < self.min_tasks:
+            return self._serial(fn, tasks, progress)
+        if not self._children:
+            self._children = [_Worker() for _ in range(self.workers)]
+        size = max(1, min(8, len(tasks) // (4 * self.workers)))
+        chunks: queue.Queue = queue.Queue()
+        for start in range(0, len(tasks), size):
+            chunks.put(start)
+        results: list = [None] * len(tasks)
+        done = queue.Queue()  # (start, results or None) per chunk; None: do it here
+
+        def feed(worker: _Worker):
+            alive = True
+            while True:
+                try:
+                    start = chunks.get_nowait()
+                except queue.Empty:
+                    return
+                if not alive:  # every chunk gets an answer: this one is done by the calling thread
+                    done.put((start, None))
+                    continue
+                try:
+                    done.put((start, worker.run(fn, list(tasks[start:start + size]))))
+                except (OSError, ValueError, EOFError, pickle.PickleError) as exc:  # ValueError: closed
+                    logger.warning("a per-pair worker stopped (%s): its pairs run here", exc)
+                    alive = False
+                    done.put((start, None))
+                except RuntimeError as exc:
+                    done.put((start, exc))
+
+        threads = [threading.Thread(target=feed, args=(w,), daemon=True) for w in self._children]
+        for t in threads:
+            t.start()
+        try:
+            for _ in range(-(-len(tasks) // size)):
+                start, value = done.get()
+                if isinstance(value, RuntimeError):
+                    raise value
+                if value is None:
+                    value = self._serial(fn, tasks[start:start + size], None)
+                results[start:start + len(value)] = value
+                for _ in value:
+                    if progress is not None:
+                        progress()
+        except BaseException:
+            self.close()  # Ctrl-C or a failed task: the children stop with the run
+            raise
+        if any(w.proc.poll() is not None for w in self._children):
+            self.close()  # a dead child: the next map starts new ones
+        return results
+
+    @staticmethod
+    def _serial(fn: Callable, tasks: Sequence, progress: Callable[[], None] | None) -> list:
+        out = []
+        for t in tasks:
+            out.append(fn(t))
+            if progress is not None:
+                progress()
+        return out
+
+    def close(self) -> None:
+        for w in self._children:
+            w.close()
+        self._children = []
+
+
+def _serve() -> None:
+    """A worker's body: chunks of (function, tasks) on stdin, (ok, results or error) on stdout."""
+    import traceback
+
+    import cv2
+
+    cv2.setNumThreads(1)
+    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr  # a task's print must not corrupt the replies
+    while True:
+        try:
+            data = _read(stdin)
+        except EOFError:
+            return
+        try:
+            fn, chunk = pickle.loads(data)
+            reply = (True, [fn(t) for t in chunk])
+        except Exception:
+            reply = (False, traceback.format_exc(limit=3).strip().splitlines()[-1])
+        _send(stdout, reply)
+
+
+if __name__ == "__main__":
+    try:
+        _serve()
+    except KeyboardInterrupt:  # Ctrl-C reaches the whole process group; the parent reports it
+        pass

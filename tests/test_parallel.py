@@ -1,0 +1,100 @@
+"""The map over pairs on worker processes: the serial map's results, in order, and its failures."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from colmap_hartley import fundamental, synthetic
+from colmap_hartley.parallel import PairMap
+
+
+def _square(x):
+    return x * x
+
+
+def _pid(_):
+    return os.getpid()
+
+
+def _fails_on_seven(x):
+    if x == 7:
+        raise ValueError("seven")
+    return x
+
+
+def _exits_on_three(x):
+    if x == 3:
+        os._exit(1)  # a worker that dies (a crash in native code)
+    return -x
+
+
+def _fit(task):
+    x1, x2, seed = task
+    return fundamental.estimate_fundamental(x1, x2, seed=seed).F
+
+
+def test_results_are_the_serial_maps_in_order_and_use_other_processes():
+    with PairMap(2, min_tasks=4) as pool:
+        assert pool.map(_square, range(100)) == [x * x for x in range(100)]
+        pids = set(pool.map(_pid, range(40)))
+        assert os.getpid() not in pids and len(pids) == 2
+        seen = []
+        assert pool.map(_square, list(range(10)), progress=lambda: seen.append(1)) == [x * x for x in range(10)]
+        assert len(seen) == 10
+    # few tasks, or one worker: in this process
+    assert set(PairMap(2, min_tasks=50).map(_pid, range(10))) == {os.getpid()}
+    assert set(PairMap(1, min_tasks=1).map(_pid, range(10))) == {os.getpid()}
+
+
+def test_numerical_results_are_bit_identical_to_the_serial_ones():
+    rng = np.random.default_rng(0)
+    tasks = []
+    for s in range(12):
+        pair = synthetic.random_two_view(rng, n_points=200, noise_px=0.5)
+        tasks.append((pair.x1, pair.x2, s))
+    serial = [_fit(t) for t in tasks]
+    with PairMap(2, min_tasks=2) as pool:
+        parallel = pool.map(_fit, tasks)
+    assert all(np.array_equal(a, b) for a, b in zip(serial, parallel))
+
+
+def test_a_failing_task_raises_and_a_dead_worker_leaves_its_work_here():
+    with PairMap(2, min_tasks=2) as pool:
+        with pytest.raises(RuntimeError, match="seven"):
+            pool.map(_fails_on_seven, range(20))
+        # a new map after a failure starts new workers
+        assert pool.map(_square, range(10)) == [x * x for x in range(10)]
+    # task 3 ends its worker; its chunk and the rest are done by the other worker or here (where
+    # task 3 would end this process too: so it comes last, after the workers died on it)
+    tasks = [0, 1, 2, 4, 5, 6, 8, 9] * 4
+    with PairMap(2, min_tasks=2) as pool:
+        assert pool.map(_exits_on_three, tasks) == [-x for x in tasks]
+        pool._children[0].proc.kill()
+        pool._children[0].proc.wait()
+        assert pool.map(_square, range(40)) == [x * x for x in range(40)]
+        assert not pool._children  # the dead one was noticed; the next map starts anew
+
+
+def test_a_caller_script_without_a_main_guard_is_not_run_again(tmp_path):
+    """Unlike multiprocessing's "spawn", the workers never import the caller's main script."""
+    script = tmp_path / "no_guard.py"
+    marker = tmp_path / "runs.txt"
+    script.write_text(textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
+        with open({str(marker)!r}, "a") as fh:
+            fh.write("run\\n")
+        from colmap_hartley.parallel import PairMap
+        print(sum(PairMap(2, min_tasks=1).map(abs, range(-50, 50))))
+    """))
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == str(sum(abs(x) for x in range(-50, 50)))
+    assert marker.read_text() == "run\n"
