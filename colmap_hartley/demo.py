@@ -184,8 +184,8 @@ def make_demo_scene(
     cameras = _place_cameras(cam_rng, num_images, width, height, focal_range, perturb_deg)
     # Images of an earlier, larger demo in the same place would be reconstructed with no truth.
     names = {cam.name for cam in cameras}
-    for stale in sorted(image_dir.glob("view_[0-9][0-9].png")):
-        if stale.name not in names:
+    for stale in sorted(image_dir.glob("view_*.png")):
+        if stale.stem[5:].isdigit() and stale.name not in names:
             logger.info("Removing %s left from an earlier demo scene", stale)
             stale.unlink()
     for cam in cameras:
@@ -340,6 +340,7 @@ def _place_cameras(
     azimuths = np.radians(np.linspace(-35.0, 35.0, num_images) + rng.uniform(-3, 3, num_images))
     elevations = np.radians(rng.uniform(18.0, 35.0, num_images))
     cameras = []
+    digits = max(2, len(str(num_images - 1)))  # names sort in the order of the arc
     for i in range(num_images):
         az, el = azimuths[i], elevations[i]
         direction = np.array([np.sin(az) * np.cos(el), -np.cos(az) * np.cos(el), np.sin(el)])
@@ -354,7 +355,7 @@ def _place_cameras(
             angle = np.radians(rng.uniform(*perturb_deg))
             R = _turned(R_look, rng.normal(size=3), angle) if angle > 0 else R_look
             cam = CameraTruth(
-                name=f"view_{i:02d}.png",
+                name=f"view_{i:0{digits}d}.png",
                 width=width,
                 height=height,
                 focal=float(focal_factors[i] * width),

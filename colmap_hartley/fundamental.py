@@ -48,9 +48,14 @@ class FundamentalOptions:
     max_iters: int = 10000
     # Pairs with fewer verified matches are not estimated.
     min_matches: int = 30
+    # Each image's strongest pairs (most verified matches) are estimated, this many (the union over
+    # the images); 0: every pair. Bounds the per-pair work by the images, not by the pairs: an image's
+    # focal is limited by its principal point and lens long before its tenth pair (docs/measurements.md).
+    max_pairs_per_image: int = 10
 
     def __post_init__(self):
-        check_fields(self, positive=("max_error", "max_iters", "min_matches"), fractions=("confidence",))
+        check_fields(self, positive=("max_error", "max_iters", "min_matches"), fractions=("confidence",),
+                     non_negative=("max_pairs_per_image",))
 
 
 class Status(StrEnum):

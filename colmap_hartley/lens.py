@@ -169,7 +169,7 @@ def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dic
     by_pair = {(p.name1, p.name2): p for p in snap.pairs}
     pd: list[radial.PairDistortion | None] = []
     tasks = []
-    for g in observed:
+    for g in pairs.strongest_per_image(observed, o.max_pairs_per_image, key=lambda g: len(g.x1)):
         if g.homography_ratio > options.max_homography_ratio:
             # A plane or a pure rotation determines no F, so no lens either (a kappa would only bend
             # the matches away from their homography).

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PairGeometry", "estimate_pairs"]
+__all__ = ["PairGeometry", "estimate_pairs", "strongest_per_image"]
 
 
 @dataclass
@@ -37,6 +37,22 @@ class PairGeometry:
     idx2: np.ndarray
     fit: fundamental.FitStats
     homography_ratio: float  # fraction of the inliers one homography also explains
+
+
+def strongest_per_image(items: list, max_per_image: int, *, key=lambda p: p.num_inliers) -> list:
+    """The union of each image's `max_per_image` strongest pairs (by `key`, ties by names), in their
+    order; all of them for 0. `items` have ``name1`` and ``name2``."""
+    if max_per_image <= 0:
+        return list(items)
+    by_image: dict[str, list] = {}
+    for i, p in enumerate(items):
+        for n in (p.name1, p.name2):
+            by_image.setdefault(n, []).append(i)
+    keep = set()
+    for idx in by_image.values():
+        idx.sort(key=lambda i: (-key(items[i]), items[i].name1, items[i].name2))
+        keep.update(idx[:max_per_image])
+    return [p for i, p in enumerate(items) if i in keep]
 
 
 def verified_matches(snapshot: Snapshot, pm, kappa: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -66,9 +82,11 @@ def estimate_pairs(snapshot: Snapshot, options: fundamental.FundamentalOptions, 
                    reuse: dict[tuple[str, str], PairGeometry] | None = None, pool: PairMap | None = None,
                    desc: str = "pairs") -> list[PairGeometry]:
     """Robust F of every verified pair of the snapshot with enough matches (pairs that give none are
-    left out), of the matches undistorted with the images' `kappa` when given. A pair with no lens on
+    left out; with `options.max_pairs_per_image`, each image's strongest only), of the matches
+    undistorted with the images' `kappa` when given. A pair with no lens on
     either image takes its geometry from `reuse` when there. `pool` spreads the pairs over processes."""
-    pms = [pm for pm in snapshot.pairs if len(pm.matches) >= options.min_matches]
+    pms = strongest_per_image([pm for pm in snapshot.pairs if len(pm.matches) >= options.min_matches],
+                              options.max_pairs_per_image)
     kept = {}
     todo = []
     for pm in pms:

@@ -15,6 +15,7 @@ every map with one worker, run in this process. A child that dies leaves its chu
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import pickle
@@ -22,16 +23,56 @@ import queue
 import subprocess
 import sys
 import threading
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PairMap"]
+__all__ = ["PairMap", "one_blas_thread"]
 
 _ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 _HEADER = 8  # bytes of a message's length
+
+
+# OpenBLAS's thread-count setters, by the names numpy's, scipy's and OpenCV's copies export.
+_BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads")
+_BLAS_GETTERS = ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads", "openblas_get_num_threads")
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """One OpenBLAS thread in this process while the block runs (the counts are restored after).
+
+    The per-pair work is many small tall matrices (a least-squares Jacobian of 5000 x 8): threaded
+    OpenBLAS is slower there, and on a busy machine 40x slower (an SVD of 5000 x 8: 20 ms with the
+    default threads on a loaded 2-core machine, 0.45 ms with one). Found through the libraries this
+    process has loaded (Linux; elsewhere nothing changes)."""
+    import ctypes
+
+    restore = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = sorted({line.split()[-1] for line in fh if "openblas" in line.lower() and "/" in line})
+    except OSError:
+        paths = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        setter = next((getattr(lib, n) for n in _BLAS_SETTERS if hasattr(lib, n)), None)
+        getter = next((getattr(lib, n) for n in _BLAS_GETTERS if hasattr(lib, n)), None)
+        if setter is None or getter is None:
+            continue
+        setter.argtypes, getter.restype = [ctypes.c_int], ctypes.c_int
+        restore.append((setter, getter()))
+        setter(1)
+    try:
+        yield
+    finally:
+        for setter, count in restore:
+            setter(count)
 
 
 def _send(stream, obj) -> None:

@@ -48,7 +48,7 @@ from colmap_hartley import (
     selection,
 )
 from colmap_hartley.options import InitOptions, as_dict
-from colmap_hartley.parallel import PairMap
+from colmap_hartley.parallel import PairMap, one_blas_thread
 from colmap_hartley.report import REPORT_NAME, CollectionReport, Report, build_report
 
 logger = logging.getLogger(__name__)
@@ -444,8 +444,9 @@ def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bo
         if reconstruct and options.export.render else None
     pool = PairMap(options.num_threads)
     try:
-        return _stages(db_path, image_path, output, options, progress, timings, backup, worker, pool,
-                       reconstruct=reconstruct)
+        with one_blas_thread():  # numpy's work here is small matrices (see parallel.one_blas_thread)
+            return _stages(db_path, image_path, output, options, progress, timings, backup, worker, pool,
+                           reconstruct=reconstruct)
     finally:
         pool.close()
         if worker is not None:

@@ -392,6 +392,9 @@ class DistortionOptions:
     # Estimate one radial parameter per image before Hartley's solver (for camera models with a
     # radial term: SIMPLE_RADIAL, RADIAL); off: F of the observed pixels, as a pinhole camera.
     enabled: bool = True
+    # Each image's lens from its strongest pairs (most F inliers), this many (the union over the
+    # images); 0: every pair. The lens is the costliest per-pair step (docs/measurements.md).
+    max_pairs_per_image: int = 5
     # Images of one camera share one lens unless their kappas disagree: the shared kappa may raise
     # the pooling's robust chi-square by this much per merged image (the calibration's own test).
     share_lens_max_chi2: float = 4.0
@@ -453,7 +456,8 @@ class DistortionOptions:
         check_fields(self, positive=("share_lens_max_chi2", "jacobian_step", "grid_step", "grid_max_matches",
                                      "grid_irls_iterations", "init_max_error", "band_px", "cauchy", "max_pair_sigma",
                                      "min_inliers", "lm_tolerance", "block_grid", "prior_sigma", "pool_cauchy"),
-                     non_negative=("block_bootstrap", "few_images", "few_images_bootstrap", "min_z"),
+                     non_negative=("block_bootstrap", "few_images", "few_images_bootstrap", "min_z",
+                                   "max_pairs_per_image"),
                      fractions=("identified_fraction",))
         lo, hi = self.kappa_range
         if not lo < 0 < hi:

@@ -116,3 +116,12 @@ def test_sift_matches_agree_with_truth(scene: demo.DemoScene, tmp_path) -> None:
             err = np.abs(np.sum(lines * p2, axis=1)) / np.hypot(lines[:, 0], lines[:, 1])
             # Keypoints in COLMAP's convention and the truth agree to a fraction of a pixel.
             assert np.median(err) < 0.3
+
+
+def test_names_sort_along_the_arc_beyond_100_views() -> None:
+    # Names carry as many digits as the largest index, so that name order is arc order at any size.
+    cams = demo._place_cameras(np.random.default_rng(0), 101, 64, 48, (0.8, 1.6), (0.0, 0.0))
+    names = [c.name for c in cams]
+    assert names[0] == "view_000.png" and names[-1] == "view_100.png"
+    assert sorted(names) == names
+    assert len(set(names)) == 101
