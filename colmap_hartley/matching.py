@@ -191,7 +191,7 @@ def match(
                 raise FileNotFoundError(f"vocabulary tree file not found: {options.vocab_tree_path!r}")
             else:
                 tree = options.vocab_tree_path
-            pairing = retrieval.pairing_options(tree, options.retrieval, num_images=k + 1, num_threads=num_threads)
+            pairing = retrieval.pairing_options(tree, options.retrieval, num_images=k + 1)
 
             def call(token):
                 pycolmap.match_vocabtree(str(db_path), pairing_options=pairing, cancellation_token=token, **common)

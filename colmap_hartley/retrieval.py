@@ -244,8 +244,8 @@ def ensure_vocabulary(db_path: str | os.PathLike[str], options: RetrievalOptions
     return info
 
 
-def pairing_options(vocabulary_path: str | os.PathLike[str], options: RetrievalOptions, *, num_images: int,
-                    num_threads: int) -> pycolmap.VocabTreePairingOptions:
+def pairing_options(vocabulary_path: str | os.PathLike[str], options: RetrievalOptions, *,
+                    num_images: int) -> pycolmap.VocabTreePairingOptions:
     """COLMAP's vocabulary-tree pairing with this vocabulary: ``num_images`` per query, itself included."""
     po = pycolmap.VocabTreePairingOptions()
     po.vocab_tree_path = str(vocabulary_path)
@@ -254,19 +254,22 @@ def pairing_options(vocabulary_path: str | os.PathLike[str], options: RetrievalO
     po.num_checks = options.num_checks
     po.max_num_features = options.max_num_features
     po.num_images_after_verification = 0  # spatial re-ranking: +0.06 recall for 3.5x the retrieval time
-    po.num_threads = num_threads
+    # One thread: with two, pycolmap 4.2.1 ranks differently from run to run (ties met in another order;
+    # 4 of 10 images changed their 3 nearest on a rerun), so a rerun matched other pairs. The query is a
+    # small part of matching (mixed66: 2 s of 39).
+    po.num_threads = 1
     return po
 
 
 def rank_images(db_path: str | os.PathLike[str], vocabulary_path: str | os.PathLike[str], options: RetrievalOptions,
-                *, num_images: int | None = None, num_threads: int = 1) -> dict[str, list[str]]:
+                *, num_images: int | None = None) -> dict[str, list[str]]:
     """Per image (by name), the other images by retrieval score, best first (``num_images`` of them,
     default ``num_neighbors``): COLMAP's own index and query, matching nothing."""
     k = options.num_neighbors if num_images is None else num_images
     with pycolmap.Database.open(str(db_path)) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
         generator = pycolmap.VocabTreePairGenerator(
-            pairing_options(vocabulary_path, options, num_images=k + 1, num_threads=num_threads), db)
+            pairing_options(vocabulary_path, options, num_images=k + 1), db)
         pairs = generator.all_pairs()
         del generator  # before the database closes
     ranked: dict[str, list[str]] = {n: [] for n in names.values()}

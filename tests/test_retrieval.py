@@ -117,6 +117,9 @@ def test_retrieval_ranks_the_own_room_first(two_rooms, tmp_path):
     info = retrieval.ensure_vocabulary(db, _opts())
     ranked = retrieval.rank_images(db, info.path, _opts(), num_images=9)
     assert set(ranked) == set(room)
+    # the same ranking on every run (pycolmap's threaded query is not: a rerun would match other pairs)
+    assert all(retrieval.rank_images(db, info.path, _opts(), num_images=3)
+               == {n: o[:3] for n, o in ranked.items()} for _ in range(4))
     own_top3 = 0
     for name, others in ranked.items():
         assert name not in others and len(others) == 9
