@@ -16,16 +16,18 @@ _trapezoid = getattr(np, "trapezoid", None) or np.trapz  # numpy < 2 has only tr
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle of the rotation matrix R (degrees), robust to rounding."""
+    """Angle of the rotation matrix R (degrees). atan2 of sin and cos rather than arccos of the
+    trace: arccos near 1 resolves no angle below sqrt(2 eps) (1e-6 degrees), atan2 any."""
+    s = np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
     c = (np.trace(R) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    return float(np.degrees(np.arctan2(s, c)))
 
 
 def vector_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     na, nb = np.linalg.norm(a), np.linalg.norm(b)
     if na < 1e-12 or nb < 1e-12:
         return float("nan")
-    return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / (na * nb), -1.0, 1.0))))
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))))
 
 
 def centre(R: np.ndarray, t: np.ndarray) -> np.ndarray:
