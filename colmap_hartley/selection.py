@@ -66,6 +66,7 @@ __all__ = [
     "refine",
     "residuals",
     "select_cameras",
+    "trim_outliers",
     "select_model",
     "select_principal_points",
     "shared_camera_groups",
@@ -128,11 +129,20 @@ class SelectionOptions:
     # Block-coordinate rounds for a subset of free principal points (see `refine`).
     max_alternations: int = 15
     alternation_tolerance: float = 1e-6
+    # Before the final fit with freed principal points, observations whose error a Gaussian of the
+    # model's robust sigma (from the median error) would exceed with probability below this leave
+    # the model. The tail of real residuals is far heavier (10 % of them beyond that 0.1 % bound on
+    # the cropped fountain), and a least-squares fit over it put the principal points 3.6 px further
+    # off and the focal lengths 0.3 points further off there (docs/measurements.md, "Outliers and
+    # the principal point"). Models whose principal points stay at the centre are not trimmed: they
+    # stay COLMAP's (trimming them moved temple_ring's focal by 0.8 points: with a principal point
+    # 19 px off the centre and held there, the misfit is the model's, not outliers). 0: no trim.
+    trim_alpha: float = 1e-3
 
     def __post_init__(self):
         check_fields(self, positive=("alpha", "split_z", "pp_z", "loss_scale", "max_num_iterations",
                                      "max_alternations", "alternation_tolerance", "pp_min_images"),
-                     non_negative=("pp_min_observations",),
+                     non_negative=("pp_min_observations", "trim_alpha"),
                      fractions=("split_min_focal_change", "pp_min_shift", "pp_max_sigma", "pp_max_focal_sigma",
                                 "pp_min_border"))
 
@@ -182,6 +192,36 @@ def residuals(rec: pycolmap.Reconstruction, obs: Observations) -> np.ndarray:
         r[~front] = np.nan
         out[sel] = r
     return out
+
+
+def trim_outliers(rec: pycolmap.Reconstruction, alpha: float) -> tuple[pycolmap.Reconstruction, dict]:
+    """A copy of `rec` without the observations whose reprojection error exceeds the (1 - alpha)
+    quantile of a Gaussian error of the model's robust sigma: sqrt(-2 ln alpha) sigma, the chi-square
+    bound with 2 dof, where sigma = median error / sqrt(2 ln 2) (the Rayleigh median, unmoved by the
+    tail). Points left with fewer than two observations go (COLMAP's `delete_observation`)."""
+    rec = pycolmap.Reconstruction(rec)
+    obs = observations(rec)
+    norm = np.hypot(*residuals(rec, obs).T)
+    stats = {"observations": int(len(norm)), "removed": 0, "sigma_px": None, "bound_px": None,
+             "points_before": rec.num_points3D(), "points_after": rec.num_points3D()}
+    if alpha <= 0 or not np.isfinite(norm).any():
+        return rec, stats
+    sigma = float(np.nanmedian(norm) / math.sqrt(2 * math.log(2)))
+    bound = sigma * math.sqrt(-2 * math.log(alpha))
+    bad = ~(norm <= bound)  # NaN (point behind the camera) counts as an outlier
+    index = {}  # (image, point3D) -> point2D indices
+    for iid in np.unique(obs.image_ids[bad]):
+        for j, p in enumerate(rec.images[int(iid)].points2D):
+            if p.has_point3D():
+                index.setdefault((int(iid), int(p.point3D_id)), []).append(j)
+    for iid, pid in zip(obs.image_ids[bad], obs.point_ids[bad]):
+        points2D = rec.images[int(iid)].points2D
+        for j in index[(int(iid), int(pid))]:
+            if points2D[j].point3D_id == pid:  # still there: deleting a short track took its others
+                rec.delete_observation(int(iid), j)
+                break
+    stats.update(removed=int(bad.sum()), sigma_px=sigma, bound_px=bound, points_after=rec.num_points3D())
+    return rec, stats
 
 
 # ------------------------------------------------------------------------------- camera assignment
@@ -664,6 +704,7 @@ class Selection:
     model: pycolmap.Reconstruction
     decisions: list[Decision]
     mapper: list[dict] = field(default_factory=list)  # each hand-back to COLMAP's mapper
+    trimmed: list[dict] = field(default_factory=list)  # what `trim_outliers` took out, and where
     seconds: float = 0.0
 
     @property
@@ -672,7 +713,7 @@ class Selection:
 
     def to_json(self) -> dict:
         return {"decisions": [d.to_json() for d in self.decisions], "mapper": _jsonable(self.mapper),
-                "seconds": round(self.seconds, 3)}
+                "outliers_removed": _jsonable(self.trimmed), "seconds": round(self.seconds, 3)}
 
 
 def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num_threads: int, seed: int,
@@ -702,6 +743,12 @@ def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
         cur, rep = mapper_refinement(fit.rec, db_path, refine_principal_point=False, num_threads=num_threads,
                                      seed=seed, image_names=image_names)
         out.mapper.append({"stage": "principal points freed", **rep})
+        cur, trimmed = trim_outliers(cur, options.trim_alpha)
+        out.trimmed.append({"stage": "principal points freed", **trimmed})
+        if trimmed["removed"]:
+            logger.info("model selection: %d of %d observations beyond %.2f px (%.4g of a Gaussian of sigma %.2f px) "
+                        "taken out before the final fit", trimmed["removed"], trimmed["observations"],
+                        trimmed["bound_px"], options.trim_alpha, trimmed["sigma_px"])
         out.model = refine(cur, "final", obs=observations(cur), refine_pp=set(dpp.freed), options=options,
                            num_threads=num_threads, covariance=False).rec
     out.seconds = time.perf_counter() - t0

@@ -94,6 +94,7 @@ class ImageSet:
         gt_file = self.path / "gt.json"
         gt = json.loads(gt_file.read_text()) if gt_file.is_file() else {"images": {}}
         self.focal: dict[str, float] = {}
+        self.pp: dict[str, np.ndarray] = {}  # principal point (COLMAP's convention: pixel centres at 0.5)
         self.pose: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for n, e in (gt.get("images") or {}).items():
             if not e:
@@ -101,6 +102,7 @@ class ImageSet:
             if e.get("K") is not None:
                 K = np.asarray(e["K"], float)
                 self.focal[n] = float((K[0, 0] + K[1, 1]) / 2)
+                self.pp[n] = K[:2, 2]
             if e.get("R") is not None and e.get("t") is not None:
                 self.pose[n] = (np.asarray(e["R"], float), np.asarray(e["t"], float).reshape(3))
 
@@ -345,13 +347,14 @@ def evaluate_run(res: dict, s: ImageSet, names: list[str]) -> dict:
     """Numbers of one method on one subset (JSON-ready)."""
     models = res.pop("models")
     best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
-    est_pose, est_focal = {}, {}
+    est_pose, est_focal, est_pp = {}, {}, {}
     if best is not None:
         for im in best.images.values():
             if im.has_pose:
                 est_pose[im.name] = _pose(im)
                 cam = best.cameras[im.camera_id]
                 est_focal[im.name] = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
+                est_pp[im.name] = np.array([cam.principal_point_x, cam.principal_point_y])
     per_image = {}
     for n in names:
         w, h = res["sizes"].get(n, (None, None))
@@ -360,6 +363,8 @@ def evaluate_run(res: dict, s: ImageSet, names: list[str]) -> dict:
                         "focal_before_err_pct": _pct(f0, fg), "focal_after_err_pct": _pct(f1, fg),
                         "focal_status": res["focal_status"].get(n), "focal_ok": res["focal_ok"].get(n, False),
                         "focal_sigma": res["focal_sigma"].get(n),
+                        "pp_err_px": (float(np.hypot(*(est_pp[n] - s.pp[n])))
+                                      if n in est_pp and n in s.pp else None),
                         "focal_after_over_max_side": None if f1 is None or not w else f1 / max(w, h)}
     # COLMAP gives a point behind a camera the error sqrt(DBL_MAX) ~ 1.3e154: count such points
     # apart instead of letting one of them make the mean meaningless.
@@ -411,6 +416,7 @@ def aggregate(runs: list[dict], s: ImageSet) -> dict:
                                              if v["focal_before_err_pct"] is not None]),
         "focal_after_abs_err_pct": M.stats([abs(v["focal_after_err_pct"]) for v in imgs
                                             if v["focal_after_err_pct"] is not None]),
+        "pp_err_px": M.stats([v["pp_err_px"] for v in imgs if v.get("pp_err_px") is not None]),
         "mean_reprojection_error": M.stats([r["mean_reprojection_error"] for r in runs]),
         "num_points3D": M.stats([r["num_points3D"] for r in runs if r["registered"]]),
         "num_points3D_invalid": int(sum(r["num_points3D_invalid"] for r in runs)),
@@ -515,7 +521,7 @@ def markdown_set(setname: str, sres: dict) -> str:
         cols = ["method", "registered"]
         if sres["has_focal"]:
             cols += ["focal err before, med / max %", "after, med / max %", "after vs COLMAP, points",
-                     "'ok': n, within 2 sigma, max err %"]
+                     "'ok': n, within 2 sigma, max err %", "principal point err, med / max px"]
         else:
             cols += ["f / max side, med / max", "f spread in run (max/min)"]
             if kind == "whole" and "consensus" in kres:
@@ -539,7 +545,7 @@ def markdown_set(setname: str, sres: dict) -> str:
             row = [LABELS[m], reg]
             if sres["has_focal"]:
                 row += [_mm(a["focal_before_abs_err_pct"]), _mm(a["focal_after_abs_err_pct"]),
-                        _vs_colmap(a, aggs.get("colmap_default")), _ok_cell(a)]
+                        _vs_colmap(a, aggs.get("colmap_default")), _ok_cell(a), _mm(a.get("pp_err_px", {}))]
             else:
                 row += [_mm(a["focal_over_max_side"], "{:.3f}"), _mm(a["focal_max_over_min_within_run"], "{:.2f}")]
                 if kind == "whole" and "consensus" in kres:

@@ -204,9 +204,8 @@ def test_temple_ring_zoom_never_worse_than_colmap(matched, tmp_path):
 def test_cropped_photos_principal_points_after_mapping(matched, tmp_path):
     """fountain_p11-s0.5-crops: off-centre crops (the principal point 115 px from the centre, median).
     Nothing "ok" far off before mapping; after mapping the selection frees the principal points:
-    final focal median <= 1 % (measured 0.8 %; COLMAP 14.8 %). Issue 13 asks for the principal points
-    within 10 px (median); measured 10.9 px, a common 10 px shift in y that these views hardly tell
-    from a tilt. The bound here, 15 px, guards that gain, not the issue's bar."""
+    final focal median <= 1 % (measured 0.5 %; COLMAP 14.8 %), principal points within 10 px, the
+    issue's bar (measured 6.8 px median; 10.9 px before the outliers were taken out of the final fit)."""
     name = "fountain_p11-s0.5-crops"
     report, _ = run(matched, name, tmp_path)
     truth, gt = true_focals(dataset(name)), _truth(name)
@@ -217,7 +216,9 @@ def test_cropped_photos_principal_points_after_mapping(matched, tmp_path):
     pp = np.array([np.hypot(im["pp_final"][0] - gt[n]["K"][0][2], im["pp_final"][1] - gt[n]["K"][1][2])
                    for n, im in report["images"].items() if im["pp_final"] is not None])
     assert len(pp) == 11 and all(im["pp_freed"] for im in report["images"].values())
-    assert np.median(pp) <= 15.0, pp
+    assert np.median(pp) <= 10.0, pp
+    trimmed = report["model_selection"]["outliers_removed"]
+    assert trimmed and 0 < trimmed[-1]["removed"] < 0.2 * trimmed[-1]["observations"], trimmed
 
 
 @pytest.mark.parametrize("name", ["fountain_p11-s0.5", "fountain_p11-s0.5-zoom", "temple_ring"])

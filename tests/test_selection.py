@@ -29,11 +29,14 @@ def _look_at(centre, target, rng, jitter_deg=3.0):
     return R, -R @ centre
 
 
-def synthetic(focals, *, pps=None, shared=True, noise=0.3, n_points=700, seed=0, k=0.0, model_focal=None):
+def synthetic(focals, *, pps=None, shared=True, noise=0.3, n_points=700, seed=0, k=0.0, model_focal=None,
+              outliers=0.0, outlier_px=(1.5, 4.0), outlier_set=None):
     """A model of len(focals) views of a box of points; observations = exact projections + noise.
     `shared`: the model gives all images ONE camera (started at `model_focal`, default the median);
     otherwise one camera each at its true focal. Principal points: `pps` (true) but every model
-    camera starts at the image centre."""
+    camera starts at the image centre. A fraction `outliers` of the observations is moved by
+    `outlier_px` (uniform range) in a random direction; their (image_id, point2D index) go into
+    `outlier_set` when given."""
     rng = np.random.default_rng(seed)
     n = len(focals)
     pps = pps if pps is not None else [(W / 2, H / 2)] * n
@@ -59,8 +62,13 @@ def synthetic(focals, *, pps=None, shared=True, noise=0.3, n_points=700, seed=0,
         Xc = X @ R.T + t
         uv = np.asarray(cam.img_from_cam(Xc, check_cheirality=False))
         uv += rng.normal(0, noise, uv.shape)
+        bad = rng.random(len(uv)) < outliers
+        phi = rng.uniform(0, 2 * math.pi, len(uv))
+        uv += (bad * rng.uniform(*outlier_px, len(uv)))[:, None] * np.stack([np.cos(phi), np.sin(phi)], 1)
         ok = (Xc[:, 2] > 0) & (uv[:, 0] > 0) & (uv[:, 0] < W) & (uv[:, 1] > 0) & (uv[:, 1] < H)
         kps = uv[ok]
+        if outlier_set is not None:
+            outlier_set.update((i + 1, j) for j, b in enumerate(bad[ok]) if b)
         cid = 1 if shared else i + 1
         frame = pycolmap.Frame()
         frame.frame_id = i + 1
@@ -165,6 +173,39 @@ def test_principal_point_freed_only_when_off_centre():
         true = pps[cid - 1]
         assert math.hypot(cam.principal_point_x - true[0], cam.principal_point_y - true[1]) < 5
     assert np.all(np.abs(focal_errors(out, focals)) < 0.01)
+
+
+def test_trim_takes_out_the_outliers_and_the_principal_points_gain():
+    """Outliers (8 %, 1.5-4 px against 0.3 px noise) leave with few inliers; the free-principal-point
+    fit on what is left is closer to the truth than on everything."""
+    focals = [1150.0] * 6
+    rng = np.random.default_rng(5)
+    pps = [(W / 2 + rng.uniform(-120, 120), H / 2 + rng.uniform(-90, 90)) for _ in focals]
+    bad = set()
+    rec = synthetic(focals, pps=pps, shared=False, noise=0.3, seed=5, outliers=0.08, outlier_set=bad)
+    free = S.refine(rec, "free", obs=S.observations(rec), refine_pp=True, options=OPTIONS, num_threads=1,
+                    covariance=False).rec
+    trimmed, st = S.trim_outliers(free, OPTIONS.trim_alpha)
+    kept = {(int(i), j) for i in trimmed.reg_image_ids()
+            for j, p in enumerate(trimmed.images[i].points2D) if p.has_point3D()}
+    before = {(int(i), j) for i in free.reg_image_ids() for j, p in enumerate(free.images[i].points2D)
+              if p.has_point3D()}
+    removed = before - kept
+    assert 0 < st["removed"] <= len(removed)  # a two-view point goes whole
+    assert len(removed & bad) >= 0.8 * len(bad & before), (len(removed & bad), len(bad & before))
+    inliers = before - bad
+    # (two-view points with an outlier take their inlier along; the rest is the 0.1 % tail)
+    assert len(removed & inliers) <= 0.02 * len(inliers), len(removed & inliers)
+    assert 0.25 < st["sigma_px"] < 0.4, st  # the robust sigma sees the 0.3 px noise, not the tail
+    after = S.refine(trimmed, "trimmed", obs=S.observations(trimmed), refine_pp=True, options=OPTIONS,
+                     num_threads=1, covariance=False).rec
+
+    def pp_error(model):
+        return np.median([math.hypot(c.principal_point_x - pps[cid - 1][0], c.principal_point_y - pps[cid - 1][1])
+                          for cid, c in model.cameras.items()])
+
+    assert pp_error(after) < pp_error(free), (pp_error(after), pp_error(free))
+    assert S.trim_outliers(free, 0.0)[1]["removed"] == 0
 
 
 def test_alternation_reaches_a_subset_optimum():
