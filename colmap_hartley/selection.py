@@ -114,7 +114,8 @@ class SelectionOptions:
     pp_max_focal_sigma: float = 0.01
     # and lies inside the image, at least this fraction of its side from the border.
     pp_min_border: float = 0.05
-    # A camera needs at least this many observations for its principal point to be considered.
+    # A camera needs at least this many observations for its principal point to ask for the freeing
+    # (a determined one with fewer is then freed with the others).
     pp_min_observations: int = 500
     # ... in a model of at least this many images (two views cannot separate the principal points
     # from their relative pose).
@@ -593,13 +594,14 @@ def select_principal_points(fixed: Fit, options: SelectionOptions, *, num_thread
     1. The model: at least `pp_min_images` registered images, and freeing every camera's principal
        point must pass the F-test and BIC (otherwise none is freed: the data do not ask for it).
     2. Per camera (from the all-free fit and its BA covariance), "determined": standard error below
-       `pp_max_sigma` of the larger image side, the focal length's below `pp_max_focal_sigma`, at
-       least `pp_min_observations`, and the estimate at least `pp_min_border` of the side inside
-       the image; "material": determined, and the shift from the centre exceeds `pp_min_shift` of
+       `pp_max_sigma` of the larger image side, the focal length's below `pp_max_focal_sigma`, and
+       the estimate at least `pp_min_border` of the side inside the image; "material": determined,
+       from at least `pp_min_observations`, and the shift from the centre exceeds `pp_min_shift` of
        the larger side (beyond where real cameras put it) at a Wald z above `pp_z`.
-    3. If any camera is material, every determined camera is freed (principal points are coupled
-       through the structure: one held at a wrong centre biases the others), the others stay at the
-       centre; the model with those free is refitted and must again pass F and BIC."""
+    3. If any camera is material, every determined camera is freed, however few its observations
+       (principal points are coupled through the structure: one held at a wrong centre biases the
+       others), the others stay at the centre; the model with those free is refitted and must again
+       pass F and BIC."""
     t0 = time.perf_counter()
     rec = fixed.rec
     n_model = rec.num_reg_images()
@@ -633,8 +635,6 @@ def select_principal_points(fixed: Fit, options: SelectionOptions, *, num_thread
         blockers = []  # what keeps this camera's principal point at the centre in any case
         if not model_ok:
             blockers.append("freeing the principal points does not improve the model (F-test / BIC)")
-        if n_obs[cid] < options.pp_min_observations:
-            blockers.append(f"{n_obs[cid]} observations")
         if not np.all(np.isfinite(spp)) or np.max(spp) > options.pp_max_sigma * side:
             blockers.append(f"not determined (std {np.nanmax(spp):.1f} px > {options.pp_max_sigma * side:.1f} px)")
         if border < options.pp_min_border:
@@ -649,6 +649,11 @@ def select_principal_points(fixed: Fit, options: SelectionOptions, *, num_thread
                          "larger side, where real cameras put it")
         elif np.isfinite(z) and z < options.pp_z:
             small.append(f"not significant (z = {z:.1f})")
+        if n_obs[cid] < options.pp_min_observations:
+            # Too few to ask for a free principal point on its own; but where others are freed, one
+            # held at the centre against a determined estimate would bias them all (a cropped
+            # fountain with one camera of 360 observations held 254 px off: every focal 2-17 % off).
+            small.append(f"{n_obs[cid]} observations")
         per_cam.append({"camera_id": cid, "images": n_img[cid], "observations": n_obs[cid],
                         "pp_free": pp.tolist(), "focal_sigma_rel": sf, "shift_px": float(np.hypot(*shift)),
                         "shift_over_side": float(np.hypot(*shift) / side), "sigma_px": spp.tolist(), "z": z,

@@ -175,6 +175,33 @@ def test_principal_point_freed_only_when_off_centre():
     assert np.all(np.abs(focal_errors(out, focals)) < 0.01)
 
 
+def test_few_observations_are_freed_with_the_others():
+    """A camera with too few observations to ask for a free principal point, but one the data
+    determine, is freed once the others are: held at the centre 100+ px from its own, it would pull
+    the whole model (measured on a cropped fountain: every focal 2-17 % off)."""
+    focals = [1150.0] * 6
+    rng = np.random.default_rng(7)
+    pps = [(W / 2 + s * rng.uniform(60, 120), H / 2 + rng.uniform(-90, 90)) for s in (1, -1, 1, -1, 1, -1)]
+    rec = synthetic(focals, pps=pps, shared=False, noise=0.3, seed=7)
+    image = rec.images[6]
+    for j, p in enumerate(image.points2D):
+        if j % 3 and p.has_point3D():  # keep a third of its observations
+            rec.delete_observation(6, j)
+    options = S.SelectionOptions(pp_min_observations=400)
+    obs = S.observations(rec)
+    n6 = int((obs.image_ids == 6).sum())
+    assert n6 < options.pp_min_observations < min(int((obs.image_ids == i).sum()) for i in range(1, 6))
+    fixed = S.refine(rec, "fixed", obs=obs, options=options, num_threads=1)
+    fit, d = S.select_principal_points(fixed, options, num_threads=1, obs=obs)
+    per = {c["camera_id"]: c for c in d.stats["per_camera"]}
+    assert not per[6]["material"] and per[6]["free"], per[6]
+    assert f"{n6} observations" in per[6]["why"]
+    for cid, cam in fit.rec.cameras.items():
+        true = pps[cid - 1]
+        assert math.hypot(cam.principal_point_x - true[0], cam.principal_point_y - true[1]) < 10, cid
+    assert np.all(np.abs(focal_errors(fit.rec, focals)) < 0.01)
+
+
 def test_trim_takes_out_the_outliers_and_the_principal_points_gain():
     """Outliers (8 %, 1.5-4 px against 0.3 px noise) leave with few inliers; the free-principal-point
     fit on what is left is closer to the truth than on everything."""
