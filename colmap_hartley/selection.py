@@ -125,6 +125,7 @@ class SelectionOptions:
     loss: Loss = Loss.TRIVIAL
     loss_scale: float = 1.0
     max_num_iterations: int = 100
+    tolerance: float = 1e-10  # Ceres' function, gradient and parameter tolerances
     # Refine the distortion parameters as the mapper does.
     refine_extra_params: bool = True
     # Block-coordinate rounds for a subset of free principal points (see `refine`).
@@ -141,7 +142,7 @@ class SelectionOptions:
     trim_alpha: float = 1e-3
 
     def __post_init__(self):
-        check_fields(self, positive=("alpha", "split_z", "pp_z", "loss_scale", "max_num_iterations",
+        check_fields(self, positive=("alpha", "split_z", "pp_z", "loss_scale", "max_num_iterations", "tolerance",
                                      "max_alternations", "alternation_tolerance", "pp_min_images"),
                      non_negative=("pp_min_observations", "trim_alpha"),
                      fractions=("split_min_focal_change", "pp_min_shift", "pp_max_sigma", "pp_max_focal_sigma",
@@ -367,9 +368,9 @@ def _bundle_adjust(rec: pycolmap.Reconstruction, *, refine_pp: bool, constant_ca
     ba.ceres.loss_function_scale = options.loss_scale
     ba.ceres.solver_options.num_threads = num_threads
     ba.ceres.solver_options.max_num_iterations = options.max_num_iterations
-    ba.ceres.solver_options.function_tolerance = 1e-10
-    ba.ceres.solver_options.gradient_tolerance = 1e-10
-    ba.ceres.solver_options.parameter_tolerance = 1e-10
+    ba.ceres.solver_options.function_tolerance = options.tolerance
+    ba.ceres.solver_options.gradient_tolerance = options.tolerance
+    ba.ceres.solver_options.parameter_tolerance = options.tolerance
     config = pycolmap.BundleAdjustmentConfig()
     for iid in rec.reg_image_ids():
         config.add_image(iid)
@@ -610,10 +611,18 @@ def select_principal_points(fixed: Fit, options: SelectionOptions, *, num_thread
                "pose; all stay at the image centre")
         return fixed, Decision("principal_points", sorted(rec.cameras), Choice.PP_CENTRE, why,
                                {"all_free_test": None, "final_test": None, "per_camera": []}, time.perf_counter() - t0)
-    free = refine(rec, "pp free", obs=obs, refine_pp=True, options=options, num_threads=num_threads)
+    free = refine(rec, "pp free", obs=obs, refine_pp=True, options=options, num_threads=num_threads,
+                  covariance=False)
     test_all = nested_test(fixed, free, alpha=options.alpha) if free.usable else None
     s = test_all["sigma_px"] if test_all else fixed.sigma
     model_ok = bool(test_all and test_all["significant"] and test_all["bic_prefers_large"])
+    if model_ok:
+        # The standard errors only where the model asks for free principal points: the covariance
+        # is a quarter of the step's time (15 of 54 s at 100 images), and most models keep the centre.
+        t_cov = time.perf_counter()
+        cov = intrinsic_covariance(free.rec, principal_point_free=True, options=options, num_threads=num_threads)
+        free.intrinsic_sigma = {c: np.sqrt(np.clip(np.diag(m), 0, None)) for c, m in cov.items()}
+        free.seconds += time.perf_counter() - t_cov
     n_obs = {c: 0 for c in rec.cameras}
     n_img = {c: 0 for c in rec.cameras}
     for iid in rec.reg_image_ids():
@@ -633,14 +642,14 @@ def select_principal_points(fixed: Fit, options: SelectionOptions, *, num_thread
         z = float(np.sqrt(np.sum((shift / spp) ** 2))) if np.all(spp > 0) else float("nan")
         border = min(pp[0] / w, 1 - pp[0] / w, pp[1] / h, 1 - pp[1] / h)
         blockers = []  # what keeps this camera's principal point at the centre in any case
-        if not model_ok:
+        sf = float(sig[0]) * s / _focal(cam) if sig is not None and len(sig) else float("nan")
+        if not model_ok:  # (no standard errors computed then)
             blockers.append("freeing the principal points does not improve the model (F-test / BIC)")
-        if not np.all(np.isfinite(spp)) or np.max(spp) > options.pp_max_sigma * side:
+        elif not np.all(np.isfinite(spp)) or np.max(spp) > options.pp_max_sigma * side:
             blockers.append(f"not determined (std {np.nanmax(spp):.1f} px > {options.pp_max_sigma * side:.1f} px)")
         if border < options.pp_min_border:
             blockers.append("the estimate leaves the image")
-        sf = float(sig[0]) * s / _focal(cam) if sig is not None and len(sig) else float("nan")
-        if not np.isfinite(sf) or sf > options.pp_max_focal_sigma:
+        if model_ok and (not np.isfinite(sf) or sf > options.pp_max_focal_sigma):
             blockers.append(f"the focal length is not determined to {options.pp_max_focal_sigma:.0%} "
                             f"(std {sf:.1%}): too weak a perspective to trust a principal point")
         small = []  # why this camera alone would not ask for a free principal point
