@@ -377,52 +377,67 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     index = {g: i for i, g in enumerate(free)}
     if not use or not free:
         return GroupFit({}, {}, 0.0, 0, np.zeros(len(use)))
-    P = len(use)
-    ga = np.array([group_of[e.name1] for e in use])
-    gb = np.array([group_of[e.name2] for e in use])
+    P, G = len(use), len(free)
     meas = np.log(np.array([[e.f1, e.f2] for e in use]))
     cov = np.array([[[e.sigma1**2, e.rho * e.sigma1 * e.sigma2], [e.rho * e.sigma1 * e.sigma2, e.sigma2**2]]
                     for e in use])
     info = np.linalg.inv(cov)  # [P, 2, 2]
-    # theta_full = A theta_free + c: rows of A select the free unknowns, c holds the fixed values.
-    A = np.zeros((P, 2, len(free)))
-    c = np.zeros((P, 2))
-    for k, (a, b) in enumerate(zip(ga, gb)):
-        for j, g in enumerate((a, b)):
-            if g in index:
-                A[k, j, index[g]] = 1.0
-            else:
-                c[k, j] = np.log(fixed[g])
+    # Each pair touches two unknowns: slot[p, i] is the free index of its image i (-1: fixed, whose
+    # log f enters as the constant c). The normal equations are summed block by block, so the cost
+    # is linear in the pairs (a dense [P, 2, G] design made it cubic: 160 s per call at 400 images).
+    slot = np.array([[index.get(group_of[e.name1], -1), index.get(group_of[e.name2], -1)] for e in use])
+    c = np.array([[0.0 if index.get(group_of[n], -1) >= 0 else np.log(fixed[group_of[n]])
+                   for n in (e.name1, e.name2)] for e in use])
+    free_slot = slot >= 0
+    safe = np.where(free_slot, slot, 0)
+
+    def normal_equations(w):
+        M = w[:, None, None] * info
+        y = np.einsum("pij,pj->pi", M, meas - c)
+        H, g = np.zeros((G, G)), np.zeros(G)
+        for i in (0, 1):
+            np.add.at(g, slot[free_slot[:, i], i], y[free_slot[:, i], i])
+            for j in (0, 1):
+                both = free_slot[:, i] & free_slot[:, j]
+                np.add.at(H, (slot[both, i], slot[both, j]), M[both, i, j])
+        return H, g
+
+    def predicted(theta):
+        return np.where(free_slot, theta[safe], 0.0) + c
+
     w = np.ones(P)
-    theta = np.zeros(len(free))
+    theta = np.zeros(G)
     for _ in range(iterations):
-        H = np.einsum("p,pia,pij,pjb->ab", w, A, info, A)
-        g = np.einsum("p,pia,pij,pj->a", w, A, info, meas - c)
+        H, g = normal_equations(w)
         theta_new = np.linalg.lstsq(H, g, rcond=None)[0]
-        r = np.einsum("pia,a->pi", A, theta_new) + c - meas
+        r = predicted(theta_new) - meas
         d2 = np.einsum("pi,pij,pj->p", r, info, r)
         w = 1.0 / (1.0 + d2 / cauchy**2)
         converged = np.max(np.abs(theta_new - theta)) < 1e-10
         theta = theta_new
         if converged:
             break
-    H = np.einsum("p,pia,pij,pjb->ab", w, A, info, A)
-    dof = max(2 * P - len(free), 1)
+    H, _ = normal_equations(w)
+    dof = max(2 * P - G, 1)
     chi2 = float(np.sum(w * d2))
     Hinv = np.linalg.pinv(H)
     cov_theta = Hinv * max(1.0, chi2 / dof)  # scatter beyond the bootstraps widens it
     sig_noise = np.sqrt(np.maximum(np.diag(cov_theta), 0.0))
     # theta = H^-1 sum_p A_p^T w_p S_p^-1 (meas_p - c_p), linear in each pair's measurement, whose
     # derivative by a nuisance parameter is the pair's Jacobian column: D = d theta / d parameters.
-    gain = np.einsum("ab,p,pjb,pjk->pak", Hinv, w, A, info)  # [P, free, 2]
+    # gain[p] = w_p H^-1 A_p^T S_p^-1 [G, 2], A_p selecting the pair's free unknowns.
+    if nuisances:
+        cols = np.where(free_slot[:, None, :], Hinv[:, safe].transpose(1, 0, 2), 0.0)  # [P, G, 2]
+        gain = w[:, None, None] * np.einsum("pai,pik->pak", cols, info)
     for nu in nuisances:
-        D = np.zeros((len(free), len(nu.index)))
+        D = np.zeros((G, len(nu.index)))
         for k, e in enumerate(use):
             J, keys = nu.jacobians.get((e.name1, e.name2), (None, ()))
             if J is None or not np.all(np.isfinite(J)):
                 continue
+            contrib = gain[k] @ J  # [G, columns]
             for col, key in enumerate(keys):
-                D[:, nu.index[key]] += gain[k] @ J[:, col]
+                D[:, nu.index[key]] += contrib[:, col]
         cov_theta += D @ nu.cov @ D.T
     sig = np.sqrt(np.maximum(np.diag(cov_theta), 0.0))
     return GroupFit({g: float(np.exp(theta[i])) for g, i in index.items()},

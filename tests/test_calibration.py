@@ -45,6 +45,74 @@ def test_fit_focals_is_the_weighted_mean_and_ignores_a_wrong_pair():
     assert 0 not in fixed.focal and fixed.focal[1] == pytest.approx(1495, rel=0.01)
 
 
+def _dense_fit(est, group_of, fixed, nuisances, cauchy=3.0, iterations=20):
+    """fit_focals written out with a dense design matrix A [2P, G] (the textbook GLS with Cauchy IRLS and
+    D = H^-1 A^T W S^-1 J): the independent formulation the block-wise one must agree with."""
+    use = [e for e in est if e.usable]
+    free = sorted({group_of[n] for e in use for n in (e.name1, e.name2)} - set(fixed))
+    col = {g: i for i, g in enumerate(free)}
+    P, G = len(use), len(free)
+    A, c = np.zeros((2 * P, G)), np.zeros(2 * P)
+    S = np.zeros((2 * P, 2 * P))
+    for k, e in enumerate(use):
+        for i, n in enumerate((e.name1, e.name2)):
+            g = group_of[n]
+            if g in col:
+                A[2 * k + i, col[g]] = 1.0
+            else:
+                c[2 * k + i] = np.log(fixed[g])
+        off = e.rho * e.sigma1 * e.sigma2
+        S[2 * k:2 * k + 2, 2 * k:2 * k + 2] = [[e.sigma1 ** 2, off], [off, e.sigma2 ** 2]]
+    Si = np.linalg.inv(S)
+    y = np.log(np.array([[e.f1, e.f2] for e in use])).ravel()
+    w = np.ones(P)
+    for _ in range(iterations):
+        W = np.kron(np.diag(w), np.eye(2))
+        theta = np.linalg.solve(A.T @ W @ Si @ A, A.T @ W @ Si @ (y - c))
+        r = A @ theta + c - y
+        d2 = np.array([r[2 * k:2 * k + 2] @ Si[2 * k:2 * k + 2, 2 * k:2 * k + 2] @ r[2 * k:2 * k + 2]
+                       for k in range(P)])
+        w = 1.0 / (1.0 + d2 / cauchy ** 2)
+    W = np.kron(np.diag(w), np.eye(2))
+    Hinv = np.linalg.inv(A.T @ W @ Si @ A)
+    cov = Hinv * max(1.0, float(np.sum(w * d2)) / max(2 * P - G, 1))
+    for nu in nuisances:
+        J = np.zeros((2 * P, len(nu.index)))
+        for k, e in enumerate(use):
+            jac, keys = nu.jacobians[(e.name1, e.name2)]
+            for j, key in enumerate(keys):
+                J[2 * k:2 * k + 2, nu.index[key]] += jac[:, j]
+        D = Hinv @ A.T @ W @ Si @ J
+        cov = cov + D @ nu.cov @ D.T
+    return {g: float(np.exp(theta[i])) for g, i in col.items()}, {g: float(np.sqrt(cov[i, i])) for g, i in col.items()}
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_fit_focals_agrees_with_the_dense_formulation(seed):
+    rng = np.random.default_rng(seed)
+    names = [f"{i:02d}" for i in range(12)]
+    truth = dict(zip(names, rng.uniform(800, 2000, len(names))))
+    est = []
+    for a in names:
+        for b in rng.choice([n for n in names if n != a], 3, replace=False):
+            s1, s2 = rng.uniform(0.005, 0.05, 2)
+            est.append(PairEstimate(a, str(b), 200, truth[a] * np.exp(rng.normal(0, s1)),
+                                    truth[b] * np.exp(rng.normal(0, s2)), PairStatus.OK, 0.1, s1, s2, 1.0,
+                                    float(rng.uniform(-0.6, 0.6)), rng.normal(0, 1e-3, (2, 4))))
+    est[0].f1 *= 1.6  # a wrong pair: the IRLS weights matter
+    group_of = {n: i for i, n in enumerate(names)}
+    group_of[names[1]] = group_of[names[2]]  # a shared camera: both of a pair's images can be one unknown
+    fixed = {group_of[names[5]]: truth[names[5]]}  # a prior
+    pp = calibration.principal_point_nuisance(est, group_of, {n: (8.0, 5.0) for n in names})
+    fit = calibration.fit_focals(est, group_of, fixed, [pp])
+    focal, sigma = _dense_fit(est, group_of, fixed, [pp])
+    assert fit.focal.keys() == focal.keys() and group_of[names[5]] not in focal
+    for g in focal:
+        assert fit.focal[g] == pytest.approx(focal[g], rel=1e-9)
+        assert fit.sigma[g] == pytest.approx(sigma[g], rel=1e-7)
+        assert np.isfinite(fit.sigma[g]) and fit.sigma[g] > 0
+
+
 def test_a_nuisance_widens_sigma_by_its_propagated_variance():
     J = np.array([[0.02, 0.0, 0.0, 0.0], [0.0, 0.0, 0.01, 0.0]])  # d log f / d pp, per pixel
     est = [_estimate("a", "b", 1000.0, 1500.0, pp_jacobian=J)]
