@@ -27,7 +27,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from colmap_hartley import geometry, hartley
+from colmap_hartley import geometry, hartley, pairfit
 from colmap_hartley.principal import PrincipalPointMode, PrincipalPointPrior, principal_point_priors
 from colmap_hartley.statuses import describe
 from colmap_hartley.validation import OptionError, check_fields
@@ -383,8 +383,7 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
                     for e in use])
     info = np.linalg.inv(cov)  # [P, 2, 2]
     # Each pair touches two unknowns: slot[p, i] is the free index of its image i (-1: fixed, whose
-    # log f enters as the constant c). The normal equations are summed block by block, so the cost
-    # is linear in the pairs (a dense [P, 2, G] design made it cubic: 160 s per call at 400 images).
+    # log f enters as the constant c); the normal equations are summed pair by pair (`pairfit`).
     slot = np.array([[index.get(group_of[e.name1], -1), index.get(group_of[e.name2], -1)] for e in use])
     c = np.array([[0.0 if index.get(group_of[n], -1) >= 0 else np.log(fixed[group_of[n]])
                    for n in (e.name1, e.name2)] for e in use])
@@ -393,17 +392,10 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
 
     def normal_equations(w):
         M = w[:, None, None] * info
-        y = np.einsum("pij,pj->pi", M, meas - c)
-        H, g = np.zeros((G, G)), np.zeros(G)
-        for i in (0, 1):
-            np.add.at(g, slot[free_slot[:, i], i], y[free_slot[:, i], i])
-            for j in (0, 1):
-                both = free_slot[:, i] & free_slot[:, j]
-                np.add.at(H, (slot[both, i], slot[both, j]), M[both, i, j])
-        return H, g
+        return pairfit.normal_equations(slot, M, np.einsum("pij,pj->pi", M, meas - c), G)
 
     def predicted(theta):
-        return np.where(free_slot, theta[safe], 0.0) + c
+        return pairfit.at_slots(slot, theta) + c
 
     w = np.ones(P)
     theta = np.zeros(G)

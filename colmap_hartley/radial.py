@@ -50,7 +50,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from colmap_hartley import geometry
+from colmap_hartley import geometry, pairfit
 from colmap_hartley.statuses import describe
 from colmap_hartley.validation import OptionError, check_fields
 
@@ -723,26 +723,27 @@ def pool(pairs: list[PairDistortion], names: list[str], options: DistortionOptio
     cov_theta = np.eye(G) / prior
     chi2, dof = 0.0, 0
     if P:
-        A = np.zeros((P, 2, G))
-        for k, p in enumerate(use):
-            A[k, 0, gi[group_of[p.name1]]] += 1.0
-            A[k, 1, gi[group_of[p.name2]]] += 1.0
-            counts[gi[group_of[p.name1]]] += 1
-            counts[gi[group_of[p.name2]]] += 1
+        slot = np.array([[gi[group_of[p.name1]], gi[group_of[p.name2]]] for p in use])
+        np.add.at(counts, slot.ravel(), 1)
         meas = np.array([p.kappa for p in use])
         info = np.linalg.inv(np.array([p.cov for p in use]))
+
+        def normal_equations(w):
+            M = w[:, None, None] * info
+            H, g = pairfit.normal_equations(slot, M, np.einsum("pij,pj->pi", M, meas), G)
+            return H + prior * np.eye(G), g
+
         for _ in range(iterations):
-            H = np.einsum("p,pia,pij,pjb->ab", w, A, info, A) + prior * np.eye(G)
-            g = np.einsum("p,pia,pij,pj->a", w, A, info, meas)
+            H, g = normal_equations(w)
             new = np.linalg.solve(H, g)
-            r = np.einsum("pia,a->pi", A, new) - meas
+            r = pairfit.at_slots(slot, new) - meas
             d2 = np.einsum("pi,pij,pj->p", r, info, r)
             w = 1.0 / (1.0 + d2 / o.pool_cauchy**2)
             done = np.max(np.abs(new - theta)) < 1e-12
             theta = new
             if done:
                 break
-        H = np.einsum("p,pia,pij,pjb->ab", w, A, info, A) + prior * np.eye(G)
+        H, _ = normal_equations(w)
         dof = max(2 * P - G, 1)
         chi2 = float(np.sum(w * d2))
         cov_theta = np.linalg.inv(H) * max(1.0, chi2 / dof)

@@ -155,6 +155,54 @@ def test_pool_ignores_unusable_pairs_and_shares_groups():
     assert out["a"].kappa == pytest.approx(-0.05, abs=1e-3)
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_pool_agrees_with_the_dense_formulation(seed):
+    """The pair-by-pair normal equations against the textbook dense GLS (design [2P, G], prior, Cauchy IRLS)."""
+    rng = np.random.default_rng(seed)
+    names = [f"{i:02d}" for i in range(15)]
+    group_of = {n: i // 2 for i, n in enumerate(names)}  # pairs of images share a lens
+    groups = sorted(set(group_of.values()))
+    truth = rng.normal(0, 0.05, len(groups))
+    pairs = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:i + 4]:
+            s1, s2 = rng.uniform(0.005, 0.03, 2)
+            off = rng.uniform(-0.5, 0.5) * s1 * s2
+            cov = np.array([[s1 ** 2, off], [off, s2 ** 2]])
+            k = rng.multivariate_normal(truth[[group_of[a], group_of[b]]], cov) + (0.3 if rng.random() < 0.1 else 0)
+            pairs.append(_fake(a, b, k, cov))
+    o = radial.DistortionOptions()
+    out = radial.pool(pairs, names, o, group_of=group_of)
+    A = np.zeros((2 * len(pairs), len(groups)))
+    Si = np.zeros((2 * len(pairs), 2 * len(pairs)))
+    for k, p in enumerate(pairs):
+        A[2 * k, group_of[p.name1]] += 1
+        A[2 * k + 1, group_of[p.name2]] += 1
+        Si[2 * k:2 * k + 2, 2 * k:2 * k + 2] = np.linalg.inv(p.cov)
+    y = np.concatenate([p.kappa for p in pairs])
+    w = np.ones(len(pairs))
+    for _ in range(20):
+        W = np.kron(np.diag(w), np.eye(2))
+        H = A.T @ W @ Si @ A + np.eye(len(groups)) / o.prior_sigma ** 2
+        theta = np.linalg.solve(H, A.T @ W @ Si @ y)
+        r = A @ theta - y
+        d2 = np.array([r[2 * k:2 * k + 2] @ Si[2 * k:2 * k + 2, 2 * k:2 * k + 2] @ r[2 * k:2 * k + 2]
+                       for k in range(len(pairs))])
+        w = 1.0 / (1.0 + d2 / o.pool_cauchy ** 2)
+    W = np.kron(np.diag(w), np.eye(2))
+    H = A.T @ W @ Si @ A + np.eye(len(groups)) / o.prior_sigma ** 2
+    sigma = np.sqrt(np.diag(np.linalg.inv(H)) * max(1.0, np.sum(w * d2) / (2 * len(pairs) - len(groups))))
+    assert sum(v.status is DistortionStatus.OK for v in out.images.values()) >= len(names) // 2
+    for n in names:
+        g = group_of[n]
+        identified = sigma[g] < o.identified_fraction * o.prior_sigma
+        assert out.images[n].status is (DistortionStatus.OK if identified else DistortionStatus.UNIDENTIFIED)
+        assert out.images[n].sigma == pytest.approx(sigma[g] if identified else o.prior_sigma, rel=1e-6)
+        if out.images[n].kappa != 0.0:  # (0 where not distinct from 0)
+            assert out.images[n].kappa == pytest.approx(theta[g], rel=1e-6, abs=1e-12)
+        assert out.images[n].num_pairs == sum((group_of[p.name1] == g) + (group_of[p.name2] == g) for p in pairs)
+
+
 def test_pool_sigma_covers_scatter():
     """Pairs that disagree beyond their covariances widen the pooled sigma (chi-square per dof)."""
     pairs = [_fake("a", "b", [-0.05 + d, -0.05 - d], np.diag([1e-8, 1e-8])) for d in (0.004, -0.004, 0.002, -0.002)]
