@@ -66,11 +66,11 @@ __all__ = [
     "refine",
     "residuals",
     "select_cameras",
-    "trim_outliers",
     "select_model",
     "select_principal_points",
     "shared_camera_groups",
     "split_cameras",
+    "trim_outliers",
 ]
 
 
