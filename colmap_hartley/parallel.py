@@ -9,8 +9,11 @@ would inherit pycolmap's and OpenCV's threads. Each child uses one OpenCV and on
 `workers` children use `workers` cores. Every task carries its own inputs and seed: the results
 are those of the serial map, in order.
 
-A child's start costs about half a second of imports; maps of fewer than `min_tasks` tasks, and
-every map with one worker, run in this process. A child that dies leaves its chunk to this process.
+A child's start costs about a second of imports, more than a small map takes: until a map of
+`min_tasks` tasks has started them, maps run on `workers` threads of this process instead (OpenCV's
+and numpy's kernels release the GIL; one OpenCV and one BLAS thread each). Threads gain less
+(0.65-0.8 of the serial time against 0.55), so they win up to about 200 pairs (docs/measurements.md).
+Every map with one worker runs serially. A child that dies leaves its chunk to this process.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import subprocess
 import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -127,7 +131,7 @@ class PairMap:
     """``map(fn, tasks)``: ``[fn(t) for t in tasks]``, over `workers` processes when worth it. Use as a
     context manager (or call `close`) to end the children."""
 
-    def __init__(self, workers: int = 1, *, min_tasks: int = 48):
+    def __init__(self, workers: int = 1, *, min_tasks: int = 200):
         self.workers = max(1, int(workers))
         self.min_tasks = min_tasks
         self._children: list[_Worker] = []
@@ -141,8 +145,10 @@ class PairMap:
     def map(self, fn: Callable, tasks: Iterable, *, progress: Callable[[], None] | None = None) -> list:
         """`fn` (a module-level function) over `tasks`, in order; `progress()` after each result."""
         tasks = tasks if isinstance(tasks, Sequence) else list(tasks)
-        if self.workers == 1 or len(tasks) < self.min_tasks:
+        if self.workers == 1 or len(tasks) < 2:
             return self._serial(fn, tasks, progress)
+        if len(tasks) < self.min_tasks and not self._children:
+            return self._threaded(fn, tasks, progress)
         if not self._children:
             self._children = [_Worker() for _ in range(self.workers)]
         size = max(1, min(8, len(tasks) // (4 * self.workers)))
@@ -191,6 +197,26 @@ class PairMap:
         if any(w.proc.poll() is not None for w in self._children):
             self.close()  # a dead child: the next map starts new ones
         return results
+
+    def _threaded(self, fn: Callable, tasks: Sequence, progress: Callable[[], None] | None) -> list:
+        """The map on threads of this process: no start-up cost. The tasks are numpy and OpenCV
+        (their kernels release the GIL), each on one thread; results in order."""
+        import cv2
+
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        pool = ThreadPoolExecutor(self.workers, thread_name_prefix="pairmap")
+        try:
+            with one_blas_thread():
+                out = []
+                for value in pool.map(fn, tasks):
+                    out.append(value)
+                    if progress is not None:
+                        progress()
+                return out
+        finally:  # on Ctrl-C or a failed task the queued tasks are dropped, not waited for
+            pool.shutdown(wait=True, cancel_futures=True)
+            cv2.setNumThreads(threads)
 
     @staticmethod
     def _serial(fn: Callable, tasks: Sequence, progress: Callable[[], None] | None) -> list:

@@ -35,9 +35,23 @@ def _exits_on_three(x):
     return -x
 
 
+def _thread(_):
+    import threading
+    import time
+
+    time.sleep(0.01)  # long enough for the other thread to take a task
+    return threading.get_ident()
+
+
 def _fit(task):
     x1, x2, seed = task
     return fundamental.estimate_fundamental(x1, x2, seed=seed).F
+
+
+def _fit_tasks(n: int, seed: int) -> list:
+    rng = np.random.default_rng(seed)
+    pairs = [synthetic.random_two_view(rng, n_points=200, noise_px=0.5) for _ in range(n)]
+    return [(p.x1, p.x2, s) for s, p in enumerate(pairs)]
 
 
 def test_results_are_the_serial_maps_in_order_and_use_other_processes():
@@ -54,15 +68,28 @@ def test_results_are_the_serial_maps_in_order_and_use_other_processes():
 
 
 def test_numerical_results_are_bit_identical_to_the_serial_ones():
-    rng = np.random.default_rng(0)
-    tasks = []
-    for s in range(12):
-        pair = synthetic.random_two_view(rng, n_points=200, noise_px=0.5)
-        tasks.append((pair.x1, pair.x2, s))
+    tasks = _fit_tasks(12, seed=0)
     serial = [_fit(t) for t in tasks]
     with PairMap(2, min_tasks=2) as pool:
         parallel = pool.map(_fit, tasks)
     assert all(np.array_equal(a, b) for a, b in zip(serial, parallel))
+
+
+def test_small_maps_run_on_threads_here_with_the_serial_results():
+    import cv2
+
+    tasks = _fit_tasks(10, seed=1)
+    before = cv2.getNumThreads()
+    pool = PairMap(2, min_tasks=50)
+    seen = []
+    threaded = pool.map(_fit, tasks, progress=lambda: seen.append(1))
+    assert all(np.array_equal(a, _fit(t)) for a, t in zip(threaded, tasks)) and len(seen) == len(tasks)
+    assert not pool._children and cv2.getNumThreads() == before
+    assert len(set(pool.map(_thread, range(8)))) == 2
+    assert pool.map(_square, range(20)) == [x * x for x in range(20)]
+    with pytest.raises(ValueError, match="seven"):
+        pool.map(_fails_on_seven, range(20))
+    assert cv2.getNumThreads() == before
 
 
 def test_a_failing_task_raises_and_a_dead_worker_leaves_its_work_here():
