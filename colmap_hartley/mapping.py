@@ -60,6 +60,7 @@ from colmap_hartley.validation import check_fields
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "BA_MIN_RESIDUALS_FOR_THREADS",
     "Mapper",
     "MappingError",
     "MappingOptions",
@@ -72,6 +73,11 @@ __all__ = [
     "run_mapping",
     "write_reconstruction",
 ]
+
+# Bundle adjustments of at least this many residuals use `num_threads` (COLMAP's threshold is
+# 50000): on 2 cores two threads take 0.77-0.85 of one thread's time from 13k residuals on, and
+# 1.2x below 5k (docs/measurements.md, "Seed and mapping").
+BA_MIN_RESIDUALS_FOR_THREADS = 10_000
 
 
 class MappingError(RuntimeError):
@@ -230,6 +236,7 @@ def build_two_view_reconstruction(
     options.refine_extra_params = refine_extra_params
     options.print_summary = False
     options.ceres.solver_options.num_threads = num_threads
+    options.ceres.min_num_residuals_for_cpu_multi_threading = BA_MIN_RESIDUALS_FOR_THREADS
     options.ceres.solver_options.max_num_iterations = max_num_iterations
     config = pycolmap.BundleAdjustmentConfig()
     config.add_image(image_id1)
@@ -354,6 +361,7 @@ def incremental_options(
     o = pycolmap.IncrementalPipelineOptions()
     o.num_threads = num_threads
     o.mapper.num_threads = num_threads
+    o.ba_min_num_residuals_for_cpu_multi_threading = BA_MIN_RESIDUALS_FOR_THREADS
     s = _seed_everything(seed)
     o.random_seed = s
     o.mapper.random_seed = s
@@ -481,6 +489,7 @@ def global_mapping(
     o.mapper.retriangulation.random_seed = s
     o.mapper.global_positioning.use_gpu = False
     o.mapper.bundle_adjustment.ceres.use_gpu = False
+    o.mapper.bundle_adjustment.ceres.min_num_residuals_for_cpu_multi_threading = BA_MIN_RESIDUALS_FOR_THREADS
     o.image_names = list(image_names)
     if options is not None:
         o.mapper.bundle_adjustment.refine_focal_length = options.refine_focal_length

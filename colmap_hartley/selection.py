@@ -49,6 +49,7 @@ import numpy as np
 import pycolmap
 from scipy.special import fdtrc  # F's survival function (scipy.stats costs 0.3 s to import)
 
+from colmap_hartley.mapping import BA_MIN_RESIDUALS_FOR_THREADS
 from colmap_hartley.validation import check_fields
 
 logger = logging.getLogger(__name__)
@@ -367,6 +368,7 @@ def _bundle_adjust(rec: pycolmap.Reconstruction, *, refine_pp: bool, constant_ca
     ba.ceres.loss_function_type = _LOSSES[options.loss]
     ba.ceres.loss_function_scale = options.loss_scale
     ba.ceres.solver_options.num_threads = num_threads
+    ba.ceres.min_num_residuals_for_cpu_multi_threading = BA_MIN_RESIDUALS_FOR_THREADS
     ba.ceres.solver_options.max_num_iterations = options.max_num_iterations
     ba.ceres.solver_options.function_tolerance = options.tolerance
     ba.ceres.solver_options.gradient_tolerance = options.tolerance
@@ -791,6 +793,7 @@ def mapper_refinement(rec: pycolmap.Reconstruction, db_path, *, pipeline_options
     if pipeline_options is None:
         o.num_threads = num_threads
         o.mapper.num_threads = num_threads
+        o.ba_min_num_residuals_for_cpu_multi_threading = BA_MIN_RESIDUALS_FOR_THREADS
         o.random_seed = o.mapper.random_seed = o.triangulation.random_seed = seed
     pycolmap.set_random_seed(seed)
     if refine_principal_point is None:
