@@ -30,7 +30,7 @@ from typing import Literal
 
 import pycolmap
 
-from colmap_hartley import database
+from colmap_hartley import database, polling
 from colmap_hartley.validation import OptionError, check_fields
 
 logger = logging.getLogger(__name__)
@@ -185,7 +185,6 @@ def extract(
     num_threads: int,
     image_names: Iterable[str] | None = None,
     on_progress: Callable[[int, int], None] | None = None,
-    batch_size: int = 4,
     lock_timeout: float = 30.0,
 ) -> Extraction:
     """Import missing images and extract SIFT (CPU) for images that have no keypoints yet.
@@ -194,9 +193,9 @@ def extract(
     False (no EXIF) and the image centre as principal point. ``image_names`` restricts the work to
     these names (default: every image file under ``image_path``). Truncated JPEGs are skipped
     with a warning; files COLMAP cannot read are reported after extraction. Creates the database
-    if it does not exist; the caller has checked an existing one. ``on_progress(done, total)`` is
-    called after every ``batch_size`` images (pycolmap's extractor reports no progress of its own,
-    so the images go to it in batches when a callback is given).
+    if it does not exist; the caller has checked an existing one. ``on_progress(done, total)``
+    follows the extracted images while one extractor call per SIFT setting runs (`polling`); Ctrl-C
+    cancels it.
 
     COLMAP's calls run under :func:`database.exclusive_use` (a second colmap-hartley run on the
     database waits up to ``lock_timeout`` seconds instead of colliding with this one's writing threads)
@@ -210,7 +209,7 @@ def extract(
     # What is still to do is decided inside the lock: a run that waited for another finds it done.
     with database.exclusive_use(db_path, lock_timeout):
         settings = _extract_missing(db_path, image_path, options, good, num_images=len(names),
-                                    num_threads=num_threads, on_progress=on_progress, batch_size=batch_size,
+                                    num_threads=num_threads, on_progress=on_progress,
                                     lock_timeout=lock_timeout)
     done = database.names_with_features(db_path)
     for key, group in settings.items():
@@ -226,7 +225,7 @@ def extract(
 
 
 def _extract_missing(db_path: Path, image_path: Path, options: FeatureOptions, good: list[str], *, num_images: int,
-                     num_threads: int, on_progress: Callable[[int, int], None] | None, batch_size: int,
+                     num_threads: int, on_progress: Callable[[int, int], None] | None,
                      lock_timeout: float) -> dict[tuple[int, int], list[str]]:
     """Import and extract the images of `good` that have no features yet; returns them by the SIFT
     settings (first octave, feature cap) each was extracted with."""
@@ -265,13 +264,18 @@ def _extract_missing(db_path: Path, image_path: Path, options: FeatureOptions, g
         extraction.max_image_size = options.max_image_size
         extraction.sift.max_num_features = max_num_features
         extraction.sift.first_octave = octave
-        step = len(group) if on_progress is None else batch_size
-        batches = [group[i:i + step] for i in range(0, len(group), step)]
-        for names_k in batches:
-            colmap(lambda names_k=names_k, extraction=extraction: pycolmap.extract_features(
-                str(db_path), str(image_path), image_names=names_k, camera_mode=mode, reader_options=reader,
-                extraction_options=extraction, device=pycolmap.Device.cpu))
-            finished += len(names_k)
-            if on_progress is not None:
-                on_progress(finished, len(todo))
+        ids = [records[n].image_id for n in group if n in records]
+
+        def call(token, group=group, extraction=extraction):
+            pycolmap.extract_features(str(db_path), str(image_path), image_names=group, camera_mode=mode,
+                                      reader_options=reader, extraction_options=extraction,
+                                      device=pycolmap.Device.cpu, cancellation_token=token)
+
+        def count(db, ids=ids, before=finished):
+            return before + sum(bool(db.exists_keypoints(i)) for i in ids)
+
+        colmap(lambda call=call, count=count: polling.run_polled(
+            call, db_path, count=count, total=len(todo),
+            on_progress=on_progress))
+        finished += len(group)
     return settings

@@ -6,21 +6,13 @@ both have ``has_prior_focal_length`` is verified as CALIBRATED (E), otherwise UN
 A collection larger than exhaustive matching serves is matched by retrieval from its own
 vocabulary (`retrieval`) unless the user gives a vocabulary-tree file.
 
-Progress: pycolmap's matchers report none, and text pair lists (``match_image_pairs``) are split on
-spaces by COLMAP, so that a name like "Bild Nr 3.jpg" never matched. Instead ONE matcher call runs in a
-worker thread (the matchers release the GIL) while this thread counts the matched pairs every quarter
-second through a ``pycolmap.Database`` opened before the worker starts: pycolmap links its own SQLite,
-and a reader through Python's ``sqlite3`` in the same process made COLMAP's writer fail ("database is
-locked") and abort. Ctrl-C cancels the call through ``pycolmap.CancellationToken``, which COLMAP checks
-between blocks of 50 images; after ``stop_grace`` seconds the worker is left to the process's exit
-(each COLMAP write is its own transaction: the database stays sound, as under SIGKILL).
+Progress: one matcher call, its matched pairs counted while it runs (`polling`); Ctrl-C cancels it.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -28,7 +20,7 @@ from pathlib import Path
 
 import pycolmap
 
-from colmap_hartley import database, retrieval
+from colmap_hartley import database, polling, retrieval
 from colmap_hartley.retrieval import RetrievalOptions
 from colmap_hartley.validation import check_fields
 
@@ -84,55 +76,6 @@ class Matched:
     def to_json(self) -> dict:
         return {"strategy": self.strategy.value,
                 "vocabulary": None if self.vocabulary is None else self.vocabulary.to_json()}
-
-
-def _run_polled(call: Callable[[pycolmap.CancellationToken], None], db_path: Path, *, total: int | None,
-               on_progress: Callable[[int, int | None], None] | None, interval: float = 0.25,
-               stop_grace: float = 3.0) -> None:
-    """``call(token)``, a pycolmap matcher on `db_path`, in a worker thread; this thread reports
-    ``on_progress(matched pairs, total)`` while it runs, and cancels it on Ctrl-C (see the module)."""
-    token = pycolmap.CancellationToken()
-    poller = pycolmap.Database.open(str(db_path)) if on_progress is not None else None
-    done = threading.Event()
-    failure: list[BaseException] = []
-
-    def work():
-        try:
-            call(token)
-        except BaseException as exc:  # handed to the calling thread
-            failure.append(exc)
-        finally:
-            done.set()
-
-    last = None
-
-    def report():
-        nonlocal last
-        try:
-            n = poller.num_matched_image_pairs()
-        except RuntimeError:  # a busy moment: the next tick
-            return
-        if n != last:
-            on_progress(n, total)
-            last = n
-
-    worker = threading.Thread(target=work, name="colmap-matching", daemon=True)
-    try:
-        worker.start()
-        while not done.wait(interval):
-            if poller is not None:
-                report()
-    except KeyboardInterrupt:
-        token.cancel()
-        if not done.wait(stop_grace):
-            poller = None  # COLMAP still works: keep the connection (closing it would drop the process's locks)
-        raise
-    finally:
-        if poller is not None and done.is_set():
-            report()
-            poller.close()
-    if failure:
-        raise failure[0]
 
 
 def match(
@@ -196,6 +139,7 @@ def match(
             def call(token):
                 pycolmap.match_vocabtree(str(db_path), pairing_options=pairing, cancellation_token=token, **common)
         logger.info("matching %d images (%s)", len(names), strategy)
-        database.call_colmap(lambda: _run_polled(call, db_path, total=total, on_progress=on_progress), db_path,
-                             timeout=lock_timeout)
+        database.call_colmap(lambda: polling.run_polled(call, db_path, count=lambda db: db.num_matched_image_pairs(),
+                                                        total=total, on_progress=on_progress),
+                             db_path, timeout=lock_timeout)
     return result
