@@ -102,8 +102,10 @@ class CalibrationOptions:
     # camera: the separate estimates agree within `share_max_spread` (std of log f), over at least
     # three identified images (or two whose own sigmas are that tight). Noise only widens a spread,
     # so a small spread bounds the true one; a chi-square that does not reject the merge is no such
-    # evidence (ten 1536x1024 photos at their own zoom, focal spread 28 %, passed it). A merge is
-    # checked again after mapping (`selection`).
+    # evidence (ten 1536x1024 photos at their own zoom, focal spread 28 %, passed it). A merged
+    # camera's sigma is at least the spread its images' own sigmas do not explain: a true spread near
+    # the bound is possible (eleven photos through lenses 2.1 % apart measured 2.0 %; with one
+    # bootstrap draw in four they merged, 2-4 % off). A merge is checked again after mapping (`selection`).
     share: ShareMode = ShareMode.AUTO
     share_max_spread: float = 0.02
     # When no image of a size class is identified pair by pair, one focal shared by the class is
@@ -206,6 +208,8 @@ class SharingDecision:
     label: str  # "11 images of 1536x1024"
     verdict: SharingVerdict
     detail: str  # the evidence, for people
+    members: tuple[str, ...] = ()  # the images merged into one camera (SHARED by their agreement)
+    excess_spread: float = 0.0  # their focal spread beyond their own sigmas: the shared sigma's floor
 
     @property
     def text(self) -> str:
@@ -482,14 +486,19 @@ def group_cameras(estimates: list[PairEstimate], images: dict[str, ImageInput],
             joint_of = {n: (gis[0] if sep_of[n] in gis else sep_of[n]) for n in sep_of}
             joint = fit_focals(estimates, joint_of, fixed)
             per_merge = (joint.chi2 - separate.chi2) / (len(known) - 1)
-            spread = float(np.std(np.log([separate.focal[gi] for gi in known])))
+            log_f = np.log([separate.focal[gi] for gi in known])
+            spread = float(np.std(log_f))
+            # What the images' own uncertainties do not explain: how far one image's focal may be
+            # from the shared one if they are not one camera after all (its sigma covers it).
+            excess = float(np.sqrt(max(0.0, spread**2 - np.mean([separate.sigma[gi] ** 2 for gi in known]))))
             tight = len(known) >= 3 or max(separate.sigma[gi] for gi in known) <= options.share_max_spread
             share = spread <= options.share_max_spread and tight
-            verdict = "share one camera" if share else "are different cameras (or a zoom)"
+            verdict = (f"share one camera (its sigma at least {excess:.1%}, the spread beyond the images' own "
+                       "uncertainty)" if share else "are different cameras (or a zoom)")
             notes.append(SharingDecision(
                 label, SharingVerdict.SHARED if share else SharingVerdict.SEPARATE,
                 f"{len(known)} identified, focal spread {spread:.1%}, chi-square increase per merged image "
-                f"{per_merge:.2g}: {verdict}"))
+                f"{per_merge:.2g}: {verdict}", tuple(names) if share else (), excess if share else 0.0))
         if share:
             merged.update(gis)
             new_groups.append(names)
@@ -566,6 +575,7 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput], options: Ca
     `nuisances` beyond the principal points (lens distortion) widen the reported sigmas."""
     estimates = solve_pairs(pairs, images, options, seed=seed)
     groups, notes = group_cameras(estimates, images, options)
+    floor = {n: d.excess_spread for d in notes for n in d.members}
     group_of = {n: g for g, members in enumerate(groups) for n in members}
     fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
     pp_prior = principal_point_priors({n: (im.width, im.height) for n, im in images.items()},
@@ -624,9 +634,10 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput], options: Ca
             elif g in fit.focal:
                 # "shared": known only through its camera group
                 status, detail = (FocalStatus.OK if k else FocalStatus.SHARED), ""
-                if fit.sigma[g] > options.max_pair_sigma:
-                    status, detail = FocalStatus.WEAK, _weak_detail(fit.sigma[g], pp_prior[n], len(images))
-                out[n] = ImageFocal(n, fit.focal[g], fit.sigma[g], status, k, g, fit.sigma_noise[g], detail)
+                sigma = float(np.hypot(fit.sigma[g], floor.get(n, 0.0)))
+                if sigma > options.max_pair_sigma:
+                    status, detail = FocalStatus.WEAK, _weak_detail(sigma, pp_prior[n], len(images))
+                out[n] = ImageFocal(n, fit.focal[g], sigma, status, k, g, fit.sigma_noise[g], detail)
             elif g in unidentified_shared:
                 out[n] = ImageFocal(n, None, np.inf, FocalStatus.UNIDENTIFIABLE, 0, g,
                                     detail="degenerate or ill-conditioned pairs; one camera assumed, focal left to "

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from colmap_hartley import calibration, geometry, initial_pair, pairs, synthetic
-from colmap_hartley.calibration import CalibrationOptions, PairEstimate, PairStatus, SharingVerdict
+from colmap_hartley.calibration import CalibrationOptions, FocalStatus, PairEstimate, PairStatus, SharingVerdict
 from colmap_hartley.fundamental import FitStats
 
 
@@ -146,6 +146,27 @@ def test_look_alike_cameras_are_not_merged():
     groups, notes = calibration.group_cameras(est, _images(names), CalibrationOptions())
     assert all(len(g) == 1 for g in groups), notes[0].text
     assert notes[0].verdict is SharingVerdict.SEPARATE
+
+
+def test_a_merged_camera_reports_the_spread_its_images_own_sigmas_do_not_explain(monkeypatch):
+    """Nine photos of one size through lenses 1.6 % apart (std of log f), each pair good to 0.3 %: the
+    spread is below `share_max_spread`, so they share one camera, and the shared focal is no better
+    than their spread: every image's truth lies within 2 sigma of it."""
+    rng = np.random.default_rng(5)
+    names = [f"{i:02d}.jpg" for i in range(9)]
+    focals = dict(zip(names, 1400.0 * np.exp(0.016 * rng.standard_normal(9) * 1.25)))
+    est = _noisy_pairs(focals, 0.003, rng)
+    spread = np.std(np.log(list(focals.values())))
+    assert 0.01 < spread < CalibrationOptions().share_max_spread
+    groups, notes = calibration.group_cameras(est, _images(names), CalibrationOptions())
+    assert notes[0].verdict is SharingVerdict.SHARED and sorted(notes[0].members) == names
+    assert notes[0].excess_spread == pytest.approx(spread, rel=0.3)
+    monkeypatch.setattr(calibration, "solve_pairs", lambda *a, **k: est)
+    calib = calibration.calibrate([], _images(names), CalibrationOptions(), seed=0)
+    for n in names:
+        im = calib.images[n]
+        assert im.status is FocalStatus.OK and im.sigma >= notes[0].excess_spread
+        assert abs(np.log(im.focal / focals[n])) <= 2 * im.sigma
 
 
 def test_two_images_share_only_when_tight():
