@@ -196,10 +196,10 @@ def subset_db(src: Path, dst: Path, keep: list[str]) -> None:
         conn.close()
 
 
-def build_shared_db(s: ImageSet, work: Path, reuse: bool, first_octave: int | None = None) -> dict:
-    """Features + matches of the whole set, once, with the pipeline's own options
-    (``first_octave`` overrides the pipeline's "auto", e.g. -1 for COLMAP's own default)."""
-    opts = load_options(overrides=None if first_octave is None else {"features": {"first_octave": first_octave}})
+def build_shared_db(s: ImageSet, work: Path, reuse: bool, feature_overrides: dict | None = None) -> dict:
+    """Features + matches of the whole set, once, with the pipeline's own options (``feature_overrides``:
+    e.g. {"first_octave": -1} for COLMAP's own default instead of the pipeline's "auto")."""
+    opts = load_options(overrides={"features": feature_overrides} if feature_overrides else None)
     fo, mo = opts.features, opts.matching
     plain = as_dict(opts)
     key = {"names": s.names, "features": plain["features"], "matching": plain["matching"], "threads": NUM_THREADS,
@@ -602,10 +602,10 @@ def _clean(o):
 
 
 def evaluate_set(s: ImageSet, out: Path, kinds: list[str], methods: list[str], quick: bool, reuse: bool,
-                 first_octave: int | None = None) -> dict:
+                 feature_overrides: dict | None = None) -> dict:
     work = out / "work" / s.name
     t0 = time.perf_counter()
-    shared = build_shared_db(s, work / "shared", reuse, first_octave)
+    shared = build_shared_db(s, work / "shared", reuse, feature_overrides)
     methods = [m for m in methods if m != "oracle" or s.has_focal]
     sres = {"num_images": len(s.names), "has_focal": s.has_focal, "has_pose": s.has_pose,
             "shared": shared["timings_s"], "shared_reused": shared["reused"], "methods": methods, "kinds": {}}
@@ -646,6 +646,8 @@ def main(argv=None) -> int:
     ap.add_argument("--first-octave", type=int, default=None,
                     help="SIFT first octave of the shared extraction (default: the pipeline's option, 0; "
                          "COLMAP's own default is -1: upsampled, ~5x slower, ~3x the keypoints)")
+    ap.add_argument("--max-image-size", type=int, default=None,
+                    help="SIFT's max_image_size of the shared extraction (default: the pipeline's option)")
     ap.add_argument("--no-reuse", action="store_true",
                     help="rebuild the shared feature databases even if OUT/work holds matching ones")
     ap.add_argument("--keep-work", action="store_true", help="keep OUT/work (databases, models)")
@@ -678,12 +680,16 @@ def main(argv=None) -> int:
     results = {"code": code_version(), "methods": methods, "labels": LABELS, "subset_kinds": kinds, "quick": args.quick,
                "num_threads": NUM_THREADS, "seed": SEED, "pycolmap": pycolmap.__version__,
                "first_octave": load_options().features.first_octave if args.first_octave is None else args.first_octave,
+               "max_image_size": load_options().features.max_image_size if args.max_image_size is None
+               else args.max_image_size,
                "sets": {}}
+    overrides = {k: v for k, v in (("first_octave", args.first_octave), ("max_image_size", args.max_image_size))
+                 if v is not None}
     for path in sets:
         s = ImageSet(path)
         logger.info("set %s: %d images", s.name, len(s.names))
         results["sets"][s.name] = evaluate_set(s, out, kinds, methods, args.quick, reuse=not args.no_reuse,
-                                               first_octave=args.first_octave)
+                                               feature_overrides=overrides)
         results["wall_time_s"] = round(time.perf_counter() - t0, 1)
         write_outputs(results, out, plots=False)  # partial results survive an interruption
     results["wall_time_s"] = round(time.perf_counter() - t0, 1)
@@ -715,7 +721,8 @@ def code_version() -> dict:
 def write_outputs(results: dict, out: Path, plots: bool) -> None:
     md = ["# colmap-hartley evaluation", "",
           f"pycolmap {results['pycolmap']}, {results['num_threads']} threads, seed {results['seed']}, "
-          f"SIFT first_octave {results.get('first_octave')}; code {results['code']['commit']}"
+          f"SIFT first_octave {results.get('first_octave')}, max_image_size {results.get('max_image_size')}; "
+          f"code {results['code']['commit']}"
           + (f" + uncommitted changes in {', '.join(results['code']['modified'])}" if results['code']['modified']
              else "")
           + f"{', QUICK mode' if results['quick'] else ''}; total wall time {results.get('wall_time_s', 0):.0f} s.",
