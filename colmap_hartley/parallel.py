@@ -10,10 +10,12 @@ would inherit pycolmap's and OpenCV's threads. Each child uses one OpenCV and on
 are those of the serial map, in order.
 
 A child's start costs about a second of imports, more than a small map takes: until a map of
-`min_tasks` tasks has started them, maps run on `workers` threads of this process instead (OpenCV's
-and numpy's kernels release the GIL; one OpenCV and one BLAS thread each). Threads gain less
-(0.65-0.8 of the serial time against 0.55), so they win up to about 200 pairs (docs/measurements.md).
-Every map with one worker runs serially. A child that dies leaves its chunk to this process.
+`min_tasks` tasks has started them, maps run in this process, serially or, for tasks that spend
+their time in code that releases the GIL (OpenCV's robust F), on `workers` threads with one OpenCV
+and one BLAS thread each. Threads gain less than processes (0.65-0.8 of the serial time against
+0.55), so they win up to about 200 pairs; on tasks of many small numpy calls (the lens) they were
+slower than one thread (docs/measurements.md). Every map with one worker runs serially. A child
+that dies leaves its chunk to this process.
 """
 
 from __future__ import annotations
@@ -142,13 +144,15 @@ class PairMap:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def map(self, fn: Callable, tasks: Iterable, *, progress: Callable[[], None] | None = None) -> list:
-        """`fn` (a module-level function) over `tasks`, in order; `progress()` after each result."""
+    def map(self, fn: Callable, tasks: Iterable, *, progress: Callable[[], None] | None = None,
+            releases_gil: bool = False) -> list:
+        """`fn` (a module-level function) over `tasks`, in order; `progress()` after each result.
+        `releases_gil`: the tasks spend most of their time outside Python's lock (threads pay)."""
         tasks = tasks if isinstance(tasks, Sequence) else list(tasks)
         if self.workers == 1 or len(tasks) < 2:
             return self._serial(fn, tasks, progress)
         if len(tasks) < self.min_tasks and not self._children:
-            return self._threaded(fn, tasks, progress)
+            return (self._threaded if releases_gil else self._serial)(fn, tasks, progress)
         if not self._children:
             self._children = [_Worker() for _ in range(self.workers)]
         size = max(1, min(8, len(tasks) // (4 * self.workers)))
@@ -199,8 +203,8 @@ class PairMap:
         return results
 
     def _threaded(self, fn: Callable, tasks: Sequence, progress: Callable[[], None] | None) -> list:
-        """The map on threads of this process: no start-up cost. The tasks are numpy and OpenCV
-        (their kernels release the GIL), each on one thread; results in order."""
+        """The map on threads of this process: no start-up cost; each task on one OpenCV and one
+        BLAS thread; results in order."""
         import cv2
 
         threads = cv2.getNumThreads()

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,6 @@ def _exits_on_three(x):
 
 
 def _thread(_):
-    import threading
     import time
 
     time.sleep(0.01)  # long enough for the other thread to take a task
@@ -82,13 +82,14 @@ def test_small_maps_run_on_threads_here_with_the_serial_results():
     before = cv2.getNumThreads()
     pool = PairMap(2, min_tasks=50)
     seen = []
-    threaded = pool.map(_fit, tasks, progress=lambda: seen.append(1))
+    threaded = pool.map(_fit, tasks, progress=lambda: seen.append(1), releases_gil=True)
     assert all(np.array_equal(a, _fit(t)) for a, t in zip(threaded, tasks)) and len(seen) == len(tasks)
     assert not pool._children and cv2.getNumThreads() == before
-    assert len(set(pool.map(_thread, range(8)))) == 2
-    assert pool.map(_square, range(20)) == [x * x for x in range(20)]
+    assert len(set(pool.map(_thread, range(8), releases_gil=True))) == 2
+    assert set(pool.map(_thread, range(8))) == {threading.get_ident()}  # not said: serially, here
+    assert pool.map(_square, range(20), releases_gil=True) == [x * x for x in range(20)]
     with pytest.raises(ValueError, match="seven"):
-        pool.map(_fails_on_seven, range(20))
+        pool.map(_fails_on_seven, range(20), releases_gil=True)
     assert cv2.getNumThreads() == before
 
 
