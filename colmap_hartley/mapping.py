@@ -36,7 +36,8 @@ Verified against pycolmap 4.2.1:
 Determinism: every entry point takes ``num_threads`` and ``seed``; the seed goes to
 ``pycolmap.set_random_seed`` and to every ``random_seed`` option COLMAP exposes (pipeline,
 mapper, triangulator, global mapper, rotation averaging, positioner). Multi-threaded Ceres
-solves are not bit-reproducible, so ``num_threads=1`` is the only fully deterministic setting.
+solves (from ``BA_MIN_RESIDUALS_FOR_THREADS`` residuals on) are not bit-reproducible, so
+``num_threads=1`` is the only fully deterministic setting.
 """
 
 from __future__ import annotations
