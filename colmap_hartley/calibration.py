@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
+from scipy.special import chdtri  # the chi-square's inverse survival function (scipy.stats: 0.3 s to import)
 
 from colmap_hartley import geometry, hartley, pairfit
 from colmap_hartley.principal import PrincipalPointMode, PrincipalPointPrior, principal_point_priors
@@ -99,15 +100,18 @@ class CalibrationOptions:
     # the focal lengths, are not determined by it.
     max_homography_ratio: float = 0.9
     # Sharing one focal among images of one size: "auto" only on positive evidence that they are one
-    # camera: the separate estimates agree within `share_max_spread` (std of log f), over at least
-    # three identified images (or two whose own sigmas are that tight). Noise only widens a spread,
-    # so a small spread bounds the true one; a chi-square that does not reject the merge is no such
-    # evidence (ten 1536x1024 photos at their own zoom, focal spread 28 %, passed it). A merged
-    # camera's sigma is at least the spread its images' own sigmas do not explain: a true spread near
-    # the bound is possible (eleven photos through lenses 2.1 % apart measured 2.0 %; with one
-    # bootstrap draw in four they merged, 2-4 % off). A merge is checked again after mapping (`selection`).
+    # camera: their true focal spread (std of log f) is below `share_max_spread` with
+    # `share_confidence`, judged from the separate estimates of at least three identified images
+    # (two: both estimates within it, and their own sigmas that tight). Noise only widens a spread,
+    # so a small measured spread bounds the true one, once its own sampling error is allowed for:
+    # eleven photos through lenses 2.1 % apart measured 2.0-2.1 %, and merged with one bootstrap draw
+    # in four under the measured spread alone, 2-4 % off. A chi-square that does not reject the merge
+    # is no such evidence (ten 1536x1024 photos at their own zoom, focal spread 28 %, passed it). A
+    # merged camera's sigma is at least the spread its images' own sigmas do not explain. A merge is
+    # checked again after mapping (`selection`).
     share: ShareMode = ShareMode.AUTO
     share_max_spread: float = 0.02
+    share_confidence: float = 0.95
     # When no image of a size class is identified pair by pair, one focal shared by the class is
     # fitted to all its pairs at once (equal focal lengths are identifiable where two free ones are
     # not, e.g. a camera moving forward while turning); kept when its spread over a bootstrap of the
@@ -126,7 +130,7 @@ class CalibrationOptions:
         check_fields(self, non_negative=("bootstrap_samples", "principal_point_sigma", "min_conditioning",
                                          "min_inliers", "min_pair_sigma"),
                      positive=("max_pair_sigma", "share_max_spread", "max_shared_sigma"),
-                     fractions=("min_ok_fraction", "max_homography_ratio", "min_shared_agreement"))
+                     fractions=("min_ok_fraction", "share_confidence", "max_homography_ratio", "min_shared_agreement"))
         lo, hi = self.focal_bounds
         if not 0 < lo < hi:
             raise OptionError(f"focal_bounds: expected 0 < min < max, got {list(self.focal_bounds)}")
@@ -491,13 +495,21 @@ def group_cameras(estimates: list[PairEstimate], images: dict[str, ImageInput],
             # What the images' own uncertainties do not explain: how far one image's focal may be
             # from the shared one if they are not one camera after all (its sigma covers it).
             excess = float(np.sqrt(max(0.0, spread**2 - np.mean([separate.sigma[gi] ** 2 for gi in known]))))
-            tight = len(known) >= 3 or max(separate.sigma[gi] for gi in known) <= options.share_max_spread
-            share = spread <= options.share_max_spread and tight
+            if len(known) >= 3:
+                # The evidence is the spread: the true one must be below the bound with
+                # `share_confidence`, not only the measured one (k s^2 / sigma^2 ~ chi2(k - 1)).
+                bound = spread * float(np.sqrt(len(known) / chdtri(len(known) - 1, options.share_confidence)))
+                share = bound <= options.share_max_spread
+            else:  # two images: their own sigmas must be that tight
+                bound = spread
+                share = spread <= options.share_max_spread and max(
+                    separate.sigma[gi] for gi in known) <= options.share_max_spread
             verdict = (f"share one camera (its sigma at least {excess:.1%}, the spread beyond the images' own "
                        "uncertainty)" if share else "are different cameras (or a zoom)")
             notes.append(SharingDecision(
                 label, SharingVerdict.SHARED if share else SharingVerdict.SEPARATE,
-                f"{len(known)} identified, focal spread {spread:.1%}, chi-square increase per merged image "
+                f"{len(known)} identified, focal spread {spread:.1%} (true spread below {bound:.1%} with "
+                f"{options.share_confidence:.0%} confidence), chi-square increase per merged image "
                 f"{per_merge:.2g}: {verdict}", tuple(names) if share else (), excess if share else 0.0))
         if share:
             merged.update(gis)

@@ -149,24 +149,36 @@ def test_look_alike_cameras_are_not_merged():
 
 
 def test_a_merged_camera_reports_the_spread_its_images_own_sigmas_do_not_explain(monkeypatch):
-    """Nine photos of one size through lenses 1.6 % apart (std of log f), each pair good to 0.3 %: the
-    spread is below `share_max_spread`, so they share one camera, and the shared focal is no better
-    than their spread: every image's truth lies within 2 sigma of it."""
+    """Sixteen photos of one size through lenses 0.9 % apart (std of log f), each pair good to 0.3 %:
+    the true spread is below `share_max_spread` with confidence, so they share one camera, and the
+    shared focal is no better than their spread: every image's truth lies within 2 sigma of it."""
     rng = np.random.default_rng(5)
-    names = [f"{i:02d}.jpg" for i in range(9)]
-    focals = dict(zip(names, 1400.0 * np.exp(0.016 * rng.standard_normal(9) * 1.25)))
+    names = [f"{i:02d}.jpg" for i in range(16)]
+    log_f = rng.standard_normal(16)
+    focals = dict(zip(names, 1400.0 * np.exp(0.009 * (log_f - log_f.mean()) / log_f.std())))
     est = _noisy_pairs(focals, 0.003, rng)
-    spread = np.std(np.log(list(focals.values())))
-    assert 0.01 < spread < CalibrationOptions().share_max_spread
     groups, notes = calibration.group_cameras(est, _images(names), CalibrationOptions())
-    assert notes[0].verdict is SharingVerdict.SHARED and sorted(notes[0].members) == names
-    assert notes[0].excess_spread == pytest.approx(spread, rel=0.3)
+    assert notes[0].verdict is SharingVerdict.SHARED and sorted(notes[0].members) == names, notes[0].text
+    assert notes[0].excess_spread == pytest.approx(0.009, rel=0.3)
     monkeypatch.setattr(calibration, "solve_pairs", lambda *a, **k: est)
     calib = calibration.calibrate([], _images(names), CalibrationOptions(), seed=0)
     for n in names:
         im = calib.images[n]
         assert im.status is FocalStatus.OK and im.sigma >= notes[0].excess_spread
         assert abs(np.log(im.focal / focals[n])) <= 2 * im.sigma
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_look_alike_lenses_at_the_spread_bound_are_not_merged(seed):
+    """Eleven photos of one size through lenses 1.8 % apart, each pair good to 0.3 % (like the lenses
+    set, 2.1 %): a measured spread below `share_max_spread` is no positive evidence of one camera
+    when a true spread above it would often measure as much."""
+    rng = np.random.default_rng(10 + seed)
+    names = [f"{i:02d}.jpg" for i in range(11)]
+    log_f = rng.standard_normal(11)
+    focals = dict(zip(names, 1400.0 * np.exp(0.018 * (log_f - log_f.mean()) / log_f.std())))
+    groups, notes = calibration.group_cameras(_noisy_pairs(focals, 0.003, rng), _images(names), CalibrationOptions())
+    assert all(len(g) == 1 for g in groups) and notes[0].verdict is SharingVerdict.SEPARATE, notes[0].text
 
 
 def test_two_images_share_only_when_tight():
