@@ -502,17 +502,17 @@ def group_cameras(estimates: list[PairEstimate], images: dict[str, ImageInput],
                 # `share_confidence`, not only the measured one (k s^2 / sigma^2 ~ chi2(k - 1)).
                 bound = spread * float(np.sqrt(len(known) / chdtri(len(known) - 1, options.share_confidence)))
                 share = bound <= options.share_max_spread
+                evidence = f" (true spread below {bound:.1%} with {options.share_confidence:.0%} confidence)"
             else:  # two images: their own sigmas must be that tight
-                bound = spread
                 share = spread <= options.share_max_spread and max(
                     separate.sigma[gi] for gi in known) <= options.share_max_spread
+                evidence = ""
             verdict = (f"share one camera (its sigma at least {excess:.1%}, the spread beyond the images' own "
                        "uncertainty)" if share else "are different cameras (or a zoom)")
             notes.append(SharingDecision(
                 label, SharingVerdict.SHARED if share else SharingVerdict.SEPARATE,
-                f"{len(known)} identified, focal spread {spread:.1%} (true spread below {bound:.1%} with "
-                f"{options.share_confidence:.0%} confidence), chi-square increase per merged image "
-                f"{per_merge:.2g}: {verdict}", tuple(names) if share else (), excess if share else 0.0))
+                f"{len(known)} identified, focal spread {spread:.1%}{evidence}, chi-square increase per merged "
+                f"image {per_merge:.2g}: {verdict}", tuple(names) if share else (), excess if share else 0.0))
         if share:
             merged.update(gis)
             new_groups.append(names)
