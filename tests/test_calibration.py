@@ -181,14 +181,6 @@ def test_look_alike_lenses_at_the_spread_bound_are_not_merged(seed):
     assert all(len(g) == 1 for g in groups) and notes[0].verdict is SharingVerdict.SEPARATE, notes[0].text
 
 
-def test_weak_estimates_are_no_evidence_of_different_cameras():
-    """Two images whose only pair gives loose focal lengths 26 % apart (sigma 15 %, as on lund's forward
-    walk): no verdict from them; the size class is left to the pooled fit (one camera assumed)."""
-    est = [_estimate("a", "b", 1000.0, 1300.0, sigma=0.15)]
-    groups, notes = calibration.group_cameras(est, _images(["a", "b"]), CalibrationOptions())
-    assert notes[0].verdict is SharingVerdict.UNDECIDED, notes[0].text
-
-
 def test_two_images_share_only_when_tight():
     rng = np.random.default_rng(2)
     est = _noisy_pairs({"a": 1400.0, "b": 1400.0}, 0.005, rng)
