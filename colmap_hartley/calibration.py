@@ -483,9 +483,7 @@ def group_cameras(estimates: list[PairEstimate], images: dict[str, ImageInput],
             sep_of = {n: gi for gi, members in enumerate(groups) for n in members}
             fixed = {sep_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
             separate = fit_focals(estimates, sep_of, fixed)
-            # Identified: what would be reported "ok". A weak estimate (sigma above `max_pair_sigma`)
-            # is no evidence either way (lund: two weak ones 25 % apart had split one phone in 29).
-            known = [gi for gi in gis if gi in separate.focal and separate.sigma[gi] <= options.max_pair_sigma]
+            known = [gi for gi in gis if gi in separate.focal]
             if len(known) < 2:
                 notes.append(SharingDecision(label, SharingVerdict.UNDECIDED, "fewer than two identified pair by pair"))
                 continue
@@ -598,8 +596,7 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput], options: Ca
     pp_sigma = {n: p.sigma_px for n, p in pp_prior.items()}
     fit = fit_focals(estimates, group_of, fixed, [principal_point_nuisance(estimates, group_of, pp_sigma),
                                                   *nuisances])
-    # Size classes none of whose images the pairs identify (weak estimates at most): one shared focal
-    # from all their pairs.
+    # Size classes none of whose images the pairs identify: one shared focal from all their pairs.
     merged: dict[frozenset, tuple[float, float, int] | None] = {}
     if options.share is not ShareMode.NEVER:
         classes: dict[tuple[int, int], set[str]] = {}
@@ -607,13 +604,10 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput], options: Ca
             if img.prior_focal is None:
                 classes.setdefault((img.width, img.height), set()).add(n)
         for size, names in classes.items():
-            if len(names) < 2 or any(group_of[n] in fit.focal and fit.sigma[group_of[n]] <= options.max_pair_sigma
-                                     for n in names):
+            if len(names) < 2 or any(group_of[n] in fit.focal for n in names):
                 continue
             res = pooled_shared_focal(pairs, images, names, options, seed=seed)
             label = f"{len(names)} images of {size[0]}x{size[1]}"
-            # Weak estimates only: what group_cameras made of them is superseded here.
-            notes = [d for d in notes if d.label != label or d.verdict is SharingVerdict.UNDECIDED]
             if res is None or res[1] > options.max_shared_sigma:
                 why = "the pairs disagree" if res is None else f"spread {res[1]:.0%}"
                 notes.append(SharingDecision(
@@ -649,10 +643,6 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput], options: Ca
             elif g in pooled:
                 out[n] = ImageFocal(n, pooled[g][0], pooled[g][1], FocalStatus.SHARED, k, g,
                                     detail="one camera assumed")
-            elif g in unidentified_shared:  # whatever weak estimates its images have (see group_cameras)
-                out[n] = ImageFocal(n, None, np.inf, FocalStatus.UNIDENTIFIABLE, 0, g,
-                                    detail="degenerate or ill-conditioned pairs; one camera assumed, focal left to "
-                                           "bundle adjustment")
             elif g in fit.focal:
                 # "shared": known only through its camera group
                 status, detail = (FocalStatus.OK if k else FocalStatus.SHARED), ""
@@ -660,6 +650,10 @@ def calibrate(pairs: list[PairInput], images: dict[str, ImageInput], options: Ca
                 if sigma > options.max_pair_sigma:
                     status, detail = FocalStatus.WEAK, _weak_detail(sigma, pp_prior[n], len(images))
                 out[n] = ImageFocal(n, fit.focal[g], sigma, status, k, g, fit.sigma_noise[g], detail)
+            elif g in unidentified_shared:
+                out[n] = ImageFocal(n, None, np.inf, FocalStatus.UNIDENTIFIABLE, 0, g,
+                                    detail="degenerate or ill-conditioned pairs; one camera assumed, focal left to "
+                                           "bundle adjustment")
             else:
                 out[n] = ImageFocal(n, None, np.inf, FocalStatus.UNIDENTIFIABLE, 0, g,
                                     detail="no well-conditioned pair")
