@@ -234,10 +234,7 @@ class Calibration:
 def _bootstrap_fundamentals(x1: np.ndarray, x2: np.ndarray, samples: int, rng) -> np.ndarray:
     """Linear 8-point F (normalised, rank 2) of `samples` resamples with replacement: [B, 3, 3]."""
     n = len(x1)
-    # Each resample's multiplicities: n indices drawn uniformly, counted (the multinomial's
-    # distribution; `rng.multinomial` drew it 6x slower).
-    draws = rng.integers(0, n, size=(samples, n)) + (np.arange(samples) * n)[:, None]
-    counts = np.bincount(draws.ravel(), minlength=samples * n).reshape(samples, n).astype(float)  # [B, n]
+    counts = rng.multinomial(n, np.full(n, 1.0 / n), size=samples).astype(float)  # [B, n]
     return geometry.eight_point(x1, x2, weights=counts)
 
 
