@@ -104,8 +104,8 @@ class CalibrationOptions:
     # `share_confidence`, judged from the separate estimates of at least three identified images
     # (two: both estimates within it, and their own sigmas that tight). Noise only widens a spread,
     # so a small measured spread bounds the true one, once its own sampling error is allowed for:
-    # eleven photos through lenses 2.1 % apart measured 2.0-2.1 %, and merged with one bootstrap draw
-    # in four under the measured spread alone, 2-4 % off. A chi-square that does not reject the merge
+    # eleven photos through lenses 2.1 % apart measured 2.0-2.1 %, and under the measured spread alone
+    # merged at one of four seeds of another bootstrap stream, 2-4 % off. A chi-square that does not reject the merge
     # is no such evidence (ten 1536x1024 photos at their own zoom, focal spread 28 %, passed it). A
     # merged camera's sigma is at least the spread its images' own sigmas do not explain. A merge is
     # checked again after mapping (`selection`).
