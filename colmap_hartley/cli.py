@@ -57,9 +57,9 @@ Exit status: 0 done (--require_focal: 2 when no focal length could be recovered)
 
 
 def _add_common(p: argparse.ArgumentParser, *, demo: bool) -> None:
-    from colmap_hartley.calibration import ShareMode
-    from colmap_hartley.features import CameraMode
-    from colmap_hartley.mapping import Mapper
+    from colmap_hartley.calibrate.focal_fit import ShareMode
+    from colmap_hartley.colmap.features import CameraMode
+    from colmap_hartley.colmap.mapping import Mapper
 
     src = p.add_argument_group("input")
     src.add_argument("--db", type=Path, help="COLMAP database (created from --image_path if missing)")
@@ -217,7 +217,7 @@ def _configure_logging(verbose: bool, quiet: bool) -> None:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     logging.getLogger().setLevel(logging.WARNING)
     logger.setLevel(level)
-    from colmap_hartley import mapping
+    from colmap_hartley.colmap import mapping
 
     mapping.set_colmap_verbosity(verbose)
 
@@ -234,9 +234,9 @@ def main(argv: list[str] | None = None) -> int:
         _configure_logging(args.verbose, args.quiet)
         # Again: importing pycolmap installs glog's handler, which would abort the process instead.
         signal.signal(signal.SIGTERM, _raise_interrupt)
-        from colmap_hartley.database import DatabaseError
+        from colmap_hartley.colmap.database import DatabaseError
+        from colmap_hartley.colmap.mapping import MappingError
         from colmap_hartley.files import WriteFailed
-        from colmap_hartley.mapping import MappingError
         from colmap_hartley.options import ConfigError
         from colmap_hartley.pipeline import InitError
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colmap_hartley import geometry
+from colmap_hartley.solver import geometry
 
 logger = logging.getLogger(__name__)
 

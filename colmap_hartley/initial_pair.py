@@ -14,7 +14,7 @@ from enum import StrEnum
 import cv2
 import numpy as np
 
-from colmap_hartley import geometry, hartley
+from colmap_hartley.solver import geometry, hartley
 from colmap_hartley.statuses import describe
 from colmap_hartley.validation import check_fields
 

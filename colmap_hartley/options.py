@@ -15,16 +15,16 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from colmap_hartley.calibration import CalibrationOptions
-from colmap_hartley.export import ExportOptions
-from colmap_hartley.features import FeatureOptions
-from colmap_hartley.fundamental import FundamentalOptions
+from colmap_hartley.calibrate.focal_fit import CalibrationOptions
+from colmap_hartley.calibrate.radial import DistortionOptions
+from colmap_hartley.colmap.features import FeatureOptions
+from colmap_hartley.colmap.mapping import MappingOptions
+from colmap_hartley.colmap.matching import MatchingOptions
+from colmap_hartley.export.render import ExportOptions
 from colmap_hartley.initial_pair import InitialPairOptions
-from colmap_hartley.mapping import MappingOptions
-from colmap_hartley.matching import MatchingOptions
-from colmap_hartley.radial import DistortionOptions
 from colmap_hartley.scenes import SceneOptions
-from colmap_hartley.selection import SelectionOptions
+from colmap_hartley.selection.stage import SelectionOptions
+from colmap_hartley.solver.fundamental import FundamentalOptions
 from colmap_hartley.validation import OptionError, check_fields
 
 __all__ = ["ConfigError", "InitOptions", "as_dict", "load_options"]

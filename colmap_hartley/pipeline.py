@@ -33,23 +33,15 @@ from pathlib import Path
 import pycolmap
 from tqdm import tqdm
 
-from colmap_hartley import (
-    calibration,
-    database,
-    export,
-    features,
-    files,
-    initial_pair,
-    lens,
-    mapping,
-    matching,
-    pairs,
-    scenes,
-    selection,
-)
+from colmap_hartley import files, initial_pair, scenes
+from colmap_hartley.calibrate import focal_fit, pairs
+from colmap_hartley.calibrate import stage as calibrate_stage
+from colmap_hartley.colmap import database, features, mapping, matching
+from colmap_hartley.export import render as export
 from colmap_hartley.options import InitOptions, as_dict
 from colmap_hartley.parallel import PairMap, one_blas_thread
 from colmap_hartley.report import REPORT_NAME, CollectionReport, Report, build_report
+from colmap_hartley.selection import stage as model_selection
 
 logger = logging.getLogger(__name__)
 
@@ -206,13 +198,13 @@ def estimate_pairs(snap: database.Snapshot, options: InitOptions, progress: bool
     return out
 
 
-def image_inputs(images: dict[str, database.ImageRecord]) -> dict[str, calibration.ImageInput]:
+def image_inputs(images: dict[str, database.ImageRecord]) -> dict[str, focal_fit.ImageInput]:
     """What calibration needs of each image; images already sharing a database camera stay together."""
     counts: dict[int, int] = {}
     for rec in images.values():
         counts[rec.camera_id] = counts.get(rec.camera_id, 0) + 1
     return {
-        name: calibration.ImageInput(
+        name: focal_fit.ImageInput(
             name=name, width=rec.width, height=rec.height, pp=tuple(database.principal_point(rec)),
             camera_key=rec.camera_id if counts[rec.camera_id] > 1 else None,
             prior_focal=database.focal_length(rec) if rec.has_prior_focal_length else None)
@@ -221,10 +213,10 @@ def image_inputs(images: dict[str, database.ImageRecord]) -> dict[str, calibrati
 
 
 def calibrate(snap: database.Snapshot, observed: list[pairs.PairGeometry],
-              images_in: dict[str, calibration.ImageInput], options: InitOptions,
-              progress: bool, pool: PairMap | None = None) -> lens.LensCalibration:
+              images_in: dict[str, focal_fit.ImageInput], options: InitOptions,
+              progress: bool, pool: PairMap | None = None) -> calibrate_stage.LensCalibration:
     """Distortion per image (for radial camera models), then the focal lengths (`lens`)."""
-    result = lens.calibrate(snap, observed, images_in, options.calibration, options.fundamental,
+    result = calibrate_stage.calibrate(snap, observed, images_in, options.calibration, options.fundamental,
                             options.distortion, seed=options.seed, progress=progress, pool=pool)
     calib = result.calibration
     unknown = sorted(n for n, f in calib.images.items() if f.focal is None)
@@ -240,14 +232,14 @@ def default_focal(width: int, height: int) -> float:
     return 1.2 * max(width, height)
 
 
-def _seed_focal_of(calib: calibration.Calibration, images_in: dict) -> Callable[[str], float]:
+def _seed_focal_of(calib: focal_fit.Calibration, images_in: dict) -> Callable[[str], float]:
     def focal(name: str) -> float:
         f = calib.images[name].focal
         return f if f is not None else default_focal(images_in[name].width, images_in[name].height)
     return focal
 
 
-def choose_seed(geometries: list[pairs.PairGeometry], calib: calibration.Calibration, images_in: dict,
+def choose_seed(geometries: list[pairs.PairGeometry], calib: focal_fit.Calibration, images_in: dict,
                 options: InitOptions) -> initial_pair.SeedChoice:
     choice = initial_pair.choose_seed(
         geometries, focal_of=lambda n: calib.images[n].focal, pp_of=lambda n: images_in[n].pp,
@@ -261,14 +253,14 @@ def choose_seed(geometries: list[pairs.PairGeometry], calib: calibration.Calibra
     return choice
 
 
-def write_calibration(db_path: Path, result: lens.LensCalibration,
+def write_calibration(db_path: Path, result: calibrate_stage.LensCalibration,
                       options: InitOptions) -> dict[str, database.ImageRecord]:
     """Shared cameras, focal lengths and radial distortion (k1) into the database, one transaction;
     the images as they are now."""
     calib = result.calibration
     focals = {n: f.focal for n, f in calib.images.items()
-              if f.focal is not None and f.status is not calibration.FocalStatus.PRIOR}
-    k1 = {n: v.k1 for n, v in result.lenses.items() if calib.images[n].status is not calibration.FocalStatus.PRIOR}
+              if f.focal is not None and f.status is not focal_fit.FocalStatus.PRIOR}
+    k1 = {n: v.k1 for n, v in result.lenses.items() if calib.images[n].status is not focal_fit.FocalStatus.PRIOR}
     skipped, images = database.write_calibration(db_path, calib.groups, focals, k1, timeout=options.lock_timeout)
     if skipped:
         logger.info("cameras with a user prior were kept: %s", skipped)
@@ -276,7 +268,7 @@ def write_calibration(db_path: Path, result: lens.LensCalibration,
 
 
 def build_seed_model(db_path: Path, snap: database.Snapshot, images: dict[str, database.ImageRecord],
-                     choice: initial_pair.SeedChoice, calib: calibration.Calibration, images_in: dict,
+                     choice: initial_pair.SeedChoice, calib: focal_fit.Calibration, images_in: dict,
                      output: Path, options: InitOptions) -> pycolmap.Reconstruction | None:
     """The two-view model of the seed, bundle-adjusted, written to OUTPUT/init."""
     seed = choice.seed
@@ -314,11 +306,11 @@ def _write_split(db_path: Path, model: pycolmap.Reconstruction) -> pycolmap.Reco
             for im in ims:
                 camera_of[im.image_id] = ids[im.name]
                 cameras[ids[im.name]] = model.cameras[im.camera_id]
-    return selection.reassign_cameras(model, cameras, camera_of)
+    return model_selection.reassign_cameras(model, cameras, camera_of)
 
 
 def select(db_path: Path, output: Path, result: mapping.MappingResult, options: InitOptions,
-           names: list[str], restrict: bool = False) -> selection.Selection | None:
+           names: list[str], restrict: bool = False) -> model_selection.Selection | None:
     """After mapping: split shared cameras and free principal points where the data ask for it, on the
     largest model (`selection`), which is rewritten in OUTPUT/sparse/<i>. None when not run. `names`:
     the scene's images (with `restrict`, the only ones the mapper may add)."""
@@ -326,7 +318,7 @@ def select(db_path: Path, output: Path, result: mapping.MappingResult, options: 
     if not options.selection.enabled or best is None or len(names) < 3:
         return None
     index = next(i for i, m in result.models.items() if m is best)
-    sel = selection.select_model(best, options.selection, num_threads=options.num_threads, seed=options.seed,
+    sel = model_selection.select_model(best, options.selection, num_threads=options.num_threads, seed=options.seed,
                                  write_split=lambda m: _write_split(db_path, m), db_path=db_path,
                                  image_names=names if restrict else ())
     for d in sel.decisions:

@@ -15,13 +15,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from colmap_hartley import files
-from colmap_hartley.calibration import FocalStatus, PairEstimate, PairStatus, SharingDecision
+from colmap_hartley.calibrate.focal_fit import FocalStatus, PairEstimate, PairStatus, SharingDecision
+from colmap_hartley.calibrate.principal import PrincipalPointPrior
+from colmap_hartley.calibrate.radial import PairDistortion
+from colmap_hartley.calibrate.stage import ImageLens, LensCalibration
 from colmap_hartley.initial_pair import SeedChoice
-from colmap_hartley.lens import ImageLens, LensCalibration
-from colmap_hartley.principal import PrincipalPointPrior
-from colmap_hartley.radial import PairDistortion
 from colmap_hartley.scenes import SceneSplit
-from colmap_hartley.selection import Selection
+from colmap_hartley.selection.stage import Selection
 from colmap_hartley.statuses import describe
 
 __all__ = ["CollectionReport", "ImageSummary", "PairSummary", "Report", "build_report", "format_summary",

@@ -29,7 +29,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from colmap_hartley import database, features, mapping, matching, pipeline  # noqa: E402
+from colmap_hartley import pipeline  # noqa: E402
+from colmap_hartley.colmap import database, features, mapping, matching
 from colmap_hartley.options import load_options  # noqa: E402
 
 

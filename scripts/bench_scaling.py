@@ -435,7 +435,7 @@ def child(args) -> None:
     pycolmap.logging.minloglevel = 2
     scene, work = Path(args.scene), Path(args.work)
     if args.method == "ours":
-        from colmap_hartley import pipeline  # noqa: F401  (imported before the clock, as plain's pycolmap)
+        from colmap_hartley import pipeline  # noqa: F401  imported before the clock, as plain's pycolmap
     base = _status_kb("/proc/self/status", ("VmRSS",)).get("VmRSS")
     marks = StageMarks()
     res = (run_ours if args.method == "ours" else run_plain)(scene, work, args.threads, args.seed, marks)

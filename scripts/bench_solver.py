@@ -33,10 +33,10 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from colmap_hartley.bougnoux import bougnoux_batch  # noqa: E402
-from colmap_hartley.fundamental import FundamentalOptions, estimate_fundamental  # noqa: E402
-from colmap_hartley.hartley import focal_lengths, focal_lengths_batch, fundamental_8point  # noqa: E402
-from colmap_hartley.synthetic import random_two_view  # noqa: E402
+from colmap_hartley.solver.bougnoux import bougnoux_batch  # noqa: E402
+from colmap_hartley.solver.fundamental import FundamentalOptions, estimate_fundamental  # noqa: E402
+from colmap_hartley.solver.hartley import focal_lengths, focal_lengths_batch, fundamental_8point  # noqa: E402
+from colmap_hartley.solver.synthetic import random_two_view  # noqa: E402
 
 NOISE_LEVELS = (0.0, 0.1, 0.5, 1.0, 2.0)
 METHODS = ("Hartley", "Bougnoux", "PoseLib iterative")
@@ -184,7 +184,7 @@ def refinement_pass(seed: int, n: int = 20_000) -> list[str]:
     on exact F, by conditioning, general pairs and pairs whose optical axes nearly meet (camera 2 of
     an "axes_intersect" pair turned by 1e-4 to 1e-1 rad). The paper: the revision "is necessary only
     because of numerical round-off error and is not strictly necessary"."""
-    from colmap_hartley import synthetic
+    from colmap_hartley.solver import synthetic
 
     rng = np.random.default_rng(seed)
     rows = []

@@ -38,9 +38,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from colmap_hartley import database, features, fundamental, hartley, matching, synthetic  # noqa: E402
-from colmap_hartley.fundamental import FundamentalOptions  # noqa: E402
+from colmap_hartley.solver import synthetic  # noqa: E402
+from colmap_hartley.colmap import database, features, matching
 from colmap_hartley.options import load_options  # noqa: E402
+from colmap_hartley.solver import fundamental, hartley
+from colmap_hartley.solver.fundamental import FundamentalOptions  # noqa: E402
 
 VARIANTS = ("magsac", "huber-0.5", "cauchy-0.5", "inliers-only", "default")
 
@@ -139,7 +141,7 @@ def main() -> None:
     ap.add_argument("--synthetic", type=int, default=200, help="number of synthetic pairs (0: none)")
     ap.add_argument("--min-conditioning", type=float, default=0.02)
     args = ap.parse_args()
-    from colmap_hartley.mapping import set_colmap_verbosity
+    from colmap_hartley.colmap.mapping import set_colmap_verbosity
 
     set_colmap_verbosity(False)
     if args.synthetic:

@@ -23,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pycolmap  # noqa: E402
 
-from colmap_hartley import features, matching, pipeline  # noqa: E402
+from colmap_hartley import pipeline  # noqa: E402
+from colmap_hartley.colmap import features, matching
 from colmap_hartley.options import load_options  # noqa: E402
 
 

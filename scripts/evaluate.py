@@ -6,7 +6,7 @@
 
 A SET_DIR holds images/ and gt.json (see /work/shared/datasets/README.md: K, R, t per image,
 x ~ K (R X + t); entries may be null). For each set, SIFT extraction and exhaustive matching run
-ONCE (colmap_hartley.features with the pipeline's own options) into OUT/work/<set>/features.db;
+ONCE (colmap_hartley.colmap.features with the pipeline's own options) into OUT/work/<set>/features.db;
 every method then works on its own copy of that database (or of a subset database cut from it),
 so all methods see exactly the same keypoints, matches and two-view geometries.
 
@@ -55,8 +55,9 @@ sys.path.insert(0, str(HERE.parent))
 import eval_metrics as M  # noqa: E402
 import pycolmap  # noqa: E402
 
-from colmap_hartley import database, features, mapping, matching, pipeline  # noqa: E402
-from colmap_hartley.calibration import FocalStatus  # noqa: E402
+from colmap_hartley import pipeline  # noqa: E402
+from colmap_hartley.calibrate.focal_fit import FocalStatus  # noqa: E402
+from colmap_hartley.colmap import database, features, mapping, matching  # noqa: E402
 from colmap_hartley.options import as_dict, load_options  # noqa: E402
 from colmap_hartley.statuses import describe  # noqa: E402
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from colmap_hartley.bougnoux import bougnoux_batch, bougnoux_focal_lengths, bougnoux_squared_batch
+from colmap_hartley.solver.bougnoux import bougnoux_batch, bougnoux_focal_lengths, bougnoux_squared_batch
 
 
 def _skew(v):

@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from colmap_hartley import calibration, geometry, initial_pair, pairs, synthetic
-from colmap_hartley.calibration import CalibrationOptions, FocalStatus, PairEstimate, PairStatus, SharingVerdict
-from colmap_hartley.fundamental import FitStats
+from colmap_hartley import initial_pair
+from colmap_hartley.calibrate import focal_fit, pairs
+from colmap_hartley.calibrate.focal_fit import CalibrationOptions, FocalStatus, PairEstimate, PairStatus, SharingVerdict
+from colmap_hartley.solver import geometry, synthetic
+from colmap_hartley.solver.fundamental import FitStats
 
 
 def _estimate(n1, n2, f1, f2, sigma=0.01, rho=0.5, status=PairStatus.OK, pp_jacobian=None):
@@ -15,7 +17,7 @@ def _estimate(n1, n2, f1, f2, sigma=0.01, rho=0.5, status=PairStatus.OK, pp_jaco
 
 
 def _images(names, size=(1536, 1024)):
-    return {n: calibration.ImageInput(name=n, width=size[0], height=size[1], pp=(size[0] / 2, size[1] / 2))
+    return {n: focal_fit.ImageInput(name=n, width=size[0], height=size[1], pp=(size[0] / 2, size[1] / 2))
             for n in names}
 
 
@@ -35,13 +37,13 @@ def _noisy_pairs(focals: dict[str, float], sigma: float, rng, bias: dict[str, fl
 def test_fit_focals_is_the_weighted_mean_and_ignores_a_wrong_pair():
     est = [_estimate("a", "b", 1000.0, 1500.0), _estimate("a", "c", 1010.0, 2000.0),
            _estimate("b", "c", 1490.0, 2020.0), _estimate("a", "b", 1300.0, 1100.0)]  # the last one wrong
-    fit = calibration.fit_focals(est, {"a": 0, "b": 1, "c": 2}, {})
+    fit = focal_fit.fit_focals(est, {"a": 0, "b": 1, "c": 2}, {})
     assert fit.focal[0] == pytest.approx(1005, rel=0.01)
     assert fit.focal[1] == pytest.approx(1495, rel=0.01)
     assert fit.focal[2] == pytest.approx(2010, rel=0.01)
     assert fit.weights[-1] < 0.01 < fit.weights[0]  # Cauchy IRLS: the wrong pair has no say
     # a fixed group (a user's prior) is a constant
-    fixed = calibration.fit_focals(est, {"a": 0, "b": 1, "c": 2}, {0: 1000.0})
+    fixed = focal_fit.fit_focals(est, {"a": 0, "b": 1, "c": 2}, {0: 1000.0})
     assert 0 not in fixed.focal and fixed.focal[1] == pytest.approx(1495, rel=0.01)
 
 
@@ -103,8 +105,8 @@ def test_fit_focals_agrees_with_the_dense_formulation(seed):
     group_of = {n: i for i, n in enumerate(names)}
     group_of[names[1]] = group_of[names[2]]  # a shared camera: both of a pair's images can be one unknown
     fixed = {group_of[names[5]]: truth[names[5]]}  # a prior
-    pp = calibration.principal_point_nuisance(est, group_of, {n: (8.0, 5.0) for n in names})
-    fit = calibration.fit_focals(est, group_of, fixed, [pp])
+    pp = focal_fit.principal_point_nuisance(est, group_of, {n: (8.0, 5.0) for n in names})
+    fit = focal_fit.fit_focals(est, group_of, fixed, [pp])
     focal, sigma = _dense_fit(est, group_of, fixed, [pp])
     assert fit.focal.keys() == focal.keys() and group_of[names[5]] not in focal
     for g in focal:
@@ -117,9 +119,9 @@ def test_a_nuisance_widens_sigma_by_its_propagated_variance():
     J = np.array([[0.02, 0.0, 0.0, 0.0], [0.0, 0.0, 0.01, 0.0]])  # d log f / d pp, per pixel
     est = [_estimate("a", "b", 1000.0, 1500.0, pp_jacobian=J)]
     group_of = {"a": 0, "b": 1}
-    plain = calibration.fit_focals(est, group_of, {})
-    pp = calibration.principal_point_nuisance(est, group_of, {"a": (10.0, 10.0), "b": (10.0, 10.0)})
-    wide = calibration.fit_focals(est, group_of, {}, [pp])
+    plain = focal_fit.fit_focals(est, group_of, {})
+    pp = focal_fit.principal_point_nuisance(est, group_of, {"a": (10.0, 10.0), "b": (10.0, 10.0)})
+    wide = focal_fit.fit_focals(est, group_of, {}, [pp])
     assert wide.focal == plain.focal
     # one pair: log f_a moves 1:1 with the pair's measurement, so its variance gains (0.02 * 10)^2
     assert wide.sigma[0] ** 2 == pytest.approx(plain.sigma[0] ** 2 + 0.2 ** 2, rel=1e-9)
@@ -131,7 +133,7 @@ def test_one_camera_is_shared():
     rng = np.random.default_rng(0)
     names = [f"{i:02d}.jpg" for i in range(8)]
     est = _noisy_pairs({n: 1400.0 for n in names}, 0.005, rng)
-    groups, notes = calibration.group_cameras(est, _images(names), CalibrationOptions())
+    groups, notes = focal_fit.group_cameras(est, _images(names), CalibrationOptions())
     assert sorted(map(len, groups)) == [8] and notes[0].verdict is SharingVerdict.SHARED
 
 
@@ -143,7 +145,7 @@ def test_look_alike_cameras_are_not_merged():
     names = [f"{i:02d}.jpg" for i in range(10)]
     focals = dict(zip(names, np.linspace(1500, 2490, 10)))
     est = _noisy_pairs(focals, 0.10, rng)
-    groups, notes = calibration.group_cameras(est, _images(names), CalibrationOptions())
+    groups, notes = focal_fit.group_cameras(est, _images(names), CalibrationOptions())
     assert all(len(g) == 1 for g in groups), notes[0].text
     assert notes[0].verdict is SharingVerdict.SEPARATE
 
@@ -157,11 +159,11 @@ def test_a_merged_camera_reports_the_spread_its_images_own_sigmas_do_not_explain
     log_f = rng.standard_normal(16)
     focals = dict(zip(names, 1400.0 * np.exp(0.009 * (log_f - log_f.mean()) / log_f.std())))
     est = _noisy_pairs(focals, 0.003, rng)
-    groups, notes = calibration.group_cameras(est, _images(names), CalibrationOptions())
+    groups, notes = focal_fit.group_cameras(est, _images(names), CalibrationOptions())
     assert notes[0].verdict is SharingVerdict.SHARED and sorted(notes[0].members) == names, notes[0].text
     assert notes[0].excess_spread == pytest.approx(0.009, rel=0.3)
-    monkeypatch.setattr(calibration, "solve_pairs", lambda *a, **k: est)
-    calib = calibration.calibrate([], _images(names), CalibrationOptions(), seed=0)
+    monkeypatch.setattr(focal_fit, "solve_pairs", lambda *a, **k: est)
+    calib = focal_fit.calibrate([], _images(names), CalibrationOptions(), seed=0)
     for n in names:
         im = calib.images[n]
         assert im.status is FocalStatus.OK and im.sigma >= notes[0].excess_spread
@@ -177,25 +179,25 @@ def test_look_alike_lenses_at_the_spread_bound_are_not_merged(seed):
     names = [f"{i:02d}.jpg" for i in range(11)]
     log_f = rng.standard_normal(11)
     focals = dict(zip(names, 1400.0 * np.exp(0.018 * (log_f - log_f.mean()) / log_f.std())))
-    groups, notes = calibration.group_cameras(_noisy_pairs(focals, 0.003, rng), _images(names), CalibrationOptions())
+    groups, notes = focal_fit.group_cameras(_noisy_pairs(focals, 0.003, rng), _images(names), CalibrationOptions())
     assert all(len(g) == 1 for g in groups) and notes[0].verdict is SharingVerdict.SEPARATE, notes[0].text
 
 
 def test_two_images_share_only_when_tight():
     rng = np.random.default_rng(2)
     est = _noisy_pairs({"a": 1400.0, "b": 1400.0}, 0.005, rng)
-    assert len(calibration.group_cameras(est, _images(["a", "b"]), CalibrationOptions())[0]) == 1
+    assert len(focal_fit.group_cameras(est, _images(["a", "b"]), CalibrationOptions())[0]) == 1
     loose = [_estimate("a", "b", 1400.0, 1410.0, sigma=0.08)]
-    assert len(calibration.group_cameras(loose, _images(["a", "b"]), CalibrationOptions())[0]) == 2
+    assert len(focal_fit.group_cameras(loose, _images(["a", "b"]), CalibrationOptions())[0]) == 2
 
 
 def test_share_never_and_always():
     rng = np.random.default_rng(3)
     names = ["a", "b", "c"]
     est = _noisy_pairs({n: 1400.0 for n in names}, 0.005, rng)
-    assert len(calibration.group_cameras(est, _images(names), CalibrationOptions(share="never"))[0]) == 3
+    assert len(focal_fit.group_cameras(est, _images(names), CalibrationOptions(share="never"))[0]) == 3
     far = _noisy_pairs({"a": 1000.0, "b": 2000.0, "c": 3000.0}, 0.005, rng)
-    assert len(calibration.group_cameras(far, _images(names), CalibrationOptions(share="always"))[0]) == 1
+    assert len(focal_fit.group_cameras(far, _images(names), CalibrationOptions(share="always"))[0]) == 1
 
 
 def test_calibrate_statuses_end_to_end_on_exact_pairs():
@@ -207,15 +209,15 @@ def test_calibrate_statuses_end_to_end_on_exact_pairs():
         for b in cams[i + 1:]:
             both = scene.visible[a.name] & scene.visible[b.name]
             if both.sum() >= 50:
-                pairs.append(calibration.PairInput(a.name, b.name, scene.fundamental(a, b), scene.x[a.name][both],
+                pairs.append(focal_fit.PairInput(a.name, b.name, scene.fundamental(a, b), scene.x[a.name][both],
                                                    scene.x[b.name][both]))
-    images = {c.name: calibration.ImageInput(name=c.name, width=c.size[0], height=c.size[1], pp=tuple(c.K[:2, 2]))
+    images = {c.name: focal_fit.ImageInput(name=c.name, width=c.size[0], height=c.size[1], pp=tuple(c.K[:2, 2]))
               for c in cams}
-    calib = calibration.calibrate(pairs, images, CalibrationOptions(), seed=0)
+    calib = focal_fit.calibrate(pairs, images, CalibrationOptions(), seed=0)
     for c in cams:
         f = calib.images[c.name]
         assert f.focal is not None and np.isfinite(f.sigma) and f.sigma > 0
-        if f.status is calibration.FocalStatus.OK:
+        if f.status is focal_fit.FocalStatus.OK:
             assert abs(np.log(f.focal / c.K[0, 0])) < max(2 * f.sigma, 0.01), (c.name, f)
 
 

@@ -9,8 +9,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_hartley import database as dbm
-from colmap_hartley.database import DatabaseError
+from colmap_hartley.colmap import database as dbm
+from colmap_hartley.colmap.database import DatabaseError
 
 
 def _synthetic_db(path: Path, *, num_images: int = 4, num_points: int = 60, seed: int = 0,

@@ -9,7 +9,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_hartley import export
+from colmap_hartley.export import render as export
 
 o3d = pytest.importorskip("open3d")
 

@@ -29,7 +29,8 @@ import pycolmap
 import pytest
 from conftest import REPO
 
-from colmap_hartley import database, files, mapping, matching
+from colmap_hartley import files
+from colmap_hartley.colmap import database, mapping, matching
 from colmap_hartley.options import load_options
 
 # The demo's six views under names as cameras, phones and people give them, in the same name order
@@ -218,7 +219,7 @@ def test_a_colmap_call_that_meets_a_short_lock_is_retried(user_db):
 def test_a_second_run_waits_for_the_first_ones_colmap_stages(user_db):
     child = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import time
-        from colmap_hartley import database
+        from colmap_hartley.colmap import database
         with database.exclusive_use({str(user_db)!r}, 10):
             print("held", flush=True)
             time.sleep(1.5)
@@ -324,7 +325,8 @@ def test_a_backup_failing_while_it_copies_leaves_nothing(user_db):
     """Past the check for room (only a courtesy), the copy itself fails: still nothing left behind."""
     before, digest = listing(user_db.parent), sha(user_db)
     r = python(f"""
-        from colmap_hartley import database, files
+        from colmap_hartley import files
+        from colmap_hartley.colmap import database
         files.check_room = lambda *a, **k: None
         try:
             database.backup_database({str(user_db)!r})
@@ -389,7 +391,8 @@ def test_model_writes_are_checked_and_whole_or_absent(tmp_path):
     r = python(f"""
         import pycolmap
         from pathlib import Path
-        from colmap_hartley import files, mapping
+        from colmap_hartley import files
+        from colmap_hartley.colmap import mapping
         pycolmap.set_random_seed(0)
         rec = pycolmap.synthesize_dataset(pycolmap.SyntheticDatasetOptions(num_rigs=4, num_points3D=3000))
         plain = Path({str(out)!r}) / "plain"
@@ -445,7 +448,7 @@ def test_files_are_written_whole_or_not_at_all(tmp_path):
 
 def test_a_new_database_that_cannot_be_written_leaves_nothing(tmp_path):
     r = python(f"""
-        from colmap_hartley import database
+        from colmap_hartley.colmap import database
         try:
             database.create_database({str(tmp_path / 'new.db')!r})
             print("created")
@@ -589,7 +592,7 @@ def test_matching_reports_progress_from_one_colmap_call(unmatched):
 def test_ctrl_c_stops_matching_and_the_database_stays_sound(unmatched):
     child = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import sys
-        from colmap_hartley import matching
+        from colmap_hartley.colmap import matching
         from colmap_hartley.options import load_options
         print("start", flush=True)
         try:

@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 
-from colmap_hartley.fundamental import (
+from colmap_hartley.solver.fundamental import (
     FundamentalEstimate,
     FundamentalOptions,
     estimate_fundamental,
     refine_fundamental,
     sampson_distances,
 )
-from colmap_hartley.hartley import focal_lengths
-from colmap_hartley.synthetic import project, random_two_view
+from colmap_hartley.solver.hartley import focal_lengths
+from colmap_hartley.solver.synthetic import project, random_two_view
 
 
 def _with_outliers(seed, *, n_inliers=200, outlier_ratio=0.4, noise_px=0.5):

@@ -6,8 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from colmap_hartley import hartley, synthetic
-from colmap_hartley.bougnoux import bougnoux_batch
+from colmap_hartley.solver import hartley, synthetic
+from colmap_hartley.solver.bougnoux import bougnoux_batch
 
 EXACT = 1e-9  # relative tolerance on noise-free data
 SEEDS = range(40)

@@ -9,8 +9,8 @@ import pycolmap
 import pytest
 from conftest import make_scene
 
-from colmap_hartley import database as dbm
-from colmap_hartley import mapping
+from colmap_hartley.colmap import database as dbm
+from colmap_hartley.colmap import mapping
 
 
 def two_view_input(truth: pycolmap.Reconstruction, name1: str, name2: str):

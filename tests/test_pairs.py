@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from colmap_hartley.pairs import strongest_per_image
+from colmap_hartley.calibrate.pairs import strongest_per_image
 
 
 @dataclass

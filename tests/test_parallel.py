@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from colmap_hartley import fundamental, synthetic
 from colmap_hartley.parallel import PairMap
+from colmap_hartley.solver import fundamental, synthetic
 
 
 def _square(x):

@@ -8,7 +8,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_hartley import cli, database, features, pipeline
+from colmap_hartley import cli, pipeline
+from colmap_hartley.colmap import database, features
 from colmap_hartley.options import load_options
 
 

@@ -8,8 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from colmap_hartley import calibration, fundamental, geometry, hartley, lens, radial, synthetic
-from colmap_hartley.radial import DistortionStatus
+from colmap_hartley.calibrate import focal_fit, radial
+from colmap_hartley.calibrate import stage as calibrate_stage
+from colmap_hartley.calibrate.radial import DistortionStatus
+from colmap_hartley.solver import fundamental, geometry, hartley, synthetic
 
 # ------------------------------------------------------------------------------------- the model
 
@@ -218,7 +220,7 @@ SIZE = (1536, 1024)
 def _lens_scene(rng, *, n_cams=5, k1=-0.2, focal=1380.0, noise_px=0.4, outliers=0.05, n_points=2000,
                 max_matches=400):
     """A snapshot of cameras on an arc around a box of points, each through its own SIMPLE_RADIAL lens."""
-    from colmap_hartley.database import ImageRecord, PairMatches, Snapshot, TwoViewConfig
+    from colmap_hartley.colmap.database import ImageRecord, PairMatches, Snapshot, TwoViewConfig
 
     w, h = SIZE
     X = rng.uniform([-3, -2, -1.5], [3, 2, 1.5], (n_points, 3))
@@ -251,13 +253,13 @@ def _lens_scene(rng, *, n_cams=5, k1=-0.2, focal=1380.0, noise_px=0.4, outliers=
 
 
 def test_lens_stage_recovers_focal_and_k1_where_the_pinhole_model_does_not():
-    from colmap_hartley import pairs as pairs_stage
+    from colmap_hartley.calibrate import pairs as pairs_stage
     from colmap_hartley.pipeline import image_inputs
 
     snap, truth = _lens_scene(np.random.default_rng(5))
     observed = pairs_stage.estimate_pairs(snap, fundamental.FundamentalOptions(), seed=0)
     images_in = image_inputs(snap.images)
-    result = lens.calibrate(snap, observed, images_in, calibration.CalibrationOptions(),
+    result = calibrate_stage.calibrate(snap, observed, images_in, focal_fit.CalibrationOptions(),
                             fundamental.FundamentalOptions(), radial.DistortionOptions(), seed=0)
     errs = [abs(f.focal / truth[n][0] - 1) for n, f in result.calibration.images.items() if f.focal is not None]
     assert len(errs) >= 4 and np.median(errs) < 0.02
@@ -265,12 +267,12 @@ def test_lens_stage_recovers_focal_and_k1_where_the_pinhole_model_does_not():
         assert v.status is DistortionStatus.OK and abs(v.k1 - truth[n][1]) < 0.02
         assert np.isfinite(v.k1_sigma) and v.k1_sigma > 0
     assert all(np.isfinite(f.sigma) for f in result.calibration.images.values() if f.focal is not None)
-    plain = lens.calibrate(snap, observed, images_in, calibration.CalibrationOptions(),
+    plain = calibrate_stage.calibrate(snap, observed, images_in, focal_fit.CalibrationOptions(),
                            fundamental.FundamentalOptions(), radial.DistortionOptions(enabled=False), seed=0)
     assert not plain.lenses
     perr = [abs(f.focal / truth[n][0] - 1) for n, f in plain.calibration.images.items() if f.focal is not None]
     assert not perr or np.median(perr) > 5 * np.median(errs)
     # "ok" means within 10 % (without the lens model it is the pinhole answer the user asked for)
     for n, f in result.calibration.images.items():
-        if f.status is calibration.FocalStatus.OK:
+        if f.status is focal_fit.FocalStatus.OK:
             assert abs(f.focal / truth[n][0] - 1) < 0.10, (n, f)

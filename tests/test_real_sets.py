@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from conftest import dataset, true_focals
 
-from colmap_hartley import database, features, matching, pipeline
+from colmap_hartley import pipeline
+from colmap_hartley.colmap import database, features, matching
 from colmap_hartley.options import load_options
 
 pytestmark = pytest.mark.slow

@@ -15,7 +15,8 @@ import pycolmap
 import pytest
 from conftest import REPO, make_scene
 
-from colmap_hartley import cli, database, pipeline
+from colmap_hartley import cli, pipeline
+from colmap_hartley.colmap import database
 from colmap_hartley.options import load_options
 
 

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from colmap_hartley import database, features, matching, pipeline, retrieval
+from colmap_hartley import pipeline
+from colmap_hartley.colmap import database, features, matching, retrieval
 from colmap_hartley.options import load_options
 from colmap_hartley.report import CollectionReport
 from colmap_hartley.validation import OptionError

@@ -7,8 +7,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_hartley import selection as S
-from colmap_hartley.selection import Choice
+from colmap_hartley.selection import stage as S
+from colmap_hartley.selection.stage import Choice
 
 OPTIONS = S.SelectionOptions()
 

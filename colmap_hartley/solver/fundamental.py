@@ -1,6 +1,6 @@
 """Robust fundamental matrix for real correspondences (numpy, scipy, OpenCV; no pycolmap).
 
-Convention: ``x2^T F x1 = 0`` with x1, x2 in pixels (the convention of `colmap_hartley.hartley`).
+Convention: ``x2^T F x1 = 0`` with x1, x2 in pixels (the convention of `colmap_hartley.solver.hartley`).
 
 OpenCV's USAC_MAGSAC (MAGSAC++ scoring, its own local optimisation and polishing) finds F and its
 inliers; a least-squares refinement of the Sampson error over a rank-2 parametrisation then
@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from colmap_hartley import geometry
-from colmap_hartley.geometry import sampson_distances
+from colmap_hartley.solver import geometry
+from colmap_hartley.solver.geometry import sampson_distances
 from colmap_hartley.validation import check_fields
 
 __all__ = [

@@ -55,7 +55,7 @@ import pycolmap
 from tqdm import tqdm
 
 from colmap_hartley import files
-from colmap_hartley.database import DatabaseError, ImageRecord, call_colmap, read_images, read_keypoints
+from colmap_hartley.colmap.database import DatabaseError, ImageRecord, call_colmap, read_images, read_keypoints
 from colmap_hartley.validation import check_fields
 
 logger = logging.getLogger(__name__)
@@ -163,7 +163,7 @@ def build_two_view_reconstruction(
     refined jointly. Camera 1: ``cam_from_world`` = identity. Camera 2: ``cam_from_world`` =
     ``cam2_from_cam1`` = (R [3, 3], t [3]). ``points3D`` [N, 3] are in the camera-1 frame;
     point i is observed by keypoint ``idx1[i]`` of image 1 and ``idx2[i]`` of image 2 (indices
-    into :func:`colmap_hartley.database.read_keypoints`).
+    into :func:`colmap_hartley.colmap.database.read_keypoints`).
 
     Bundle adjustment refines poses, points and, when ``refine_focal``, the focal lengths;
     principal points stay fixed, as do extra (distortion) parameters unless

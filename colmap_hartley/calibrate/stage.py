@@ -11,7 +11,7 @@ barrel-distorted images gives focal lengths tens of percent off with a tight-loo
    focal the lens uncertainty alone moves by more than `max_pair_sigma` is "distortion and focal not
    separable" and gives no focal; for the others the kappas' joint covariance becomes a nuisance of
    the calibration's fit (it widens the focal sigma);
-4. `calibration.calibrate`; where it finds camera groups, their images share one kappa unless their
+4. `focal_fit.calibrate`; where it finds camera groups, their images share one kappa unless their
    kappas disagree, and steps 3-4 run again with it;
 5. COLMAP's SIMPLE_RADIAL k1 per image, k1 = kappa (f / s)^2 at the focal found (at COLMAP's own start
    where none is), with its sigma.
@@ -27,14 +27,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 from tqdm import tqdm
 
-from colmap_hartley import calibration, pairs, radial
+from colmap_hartley.calibrate import focal_fit, pairs, radial
+from colmap_hartley.calibrate.radial import DistortionOptions, DistortionStatus
 from colmap_hartley.parallel import PairMap
-from colmap_hartley.radial import DistortionOptions, DistortionStatus
 from colmap_hartley.statuses import describe
 
 if TYPE_CHECKING:
-    from colmap_hartley.database import Snapshot
-    from colmap_hartley.fundamental import FundamentalOptions
+    from colmap_hartley.colmap.database import Snapshot
+    from colmap_hartley.solver.fundamental import FundamentalOptions
 
 logger = logging.getLogger(__name__)
 
@@ -64,7 +64,7 @@ class ImageLens:
 class LensCalibration:
     """The calibration on undistorted matches, and the lens behind it."""
 
-    calibration: calibration.Calibration
+    calibration: focal_fit.Calibration
     geometries: list[pairs.PairGeometry]  # the pairs' F and inliers, undistorted (pinhole) pixels
     lenses: dict[str, ImageLens]  # empty when no distortion was estimated
     pairs: list[radial.PairDistortion] = field(default_factory=list)
@@ -97,8 +97,8 @@ def _distortion_task(task: tuple) -> radial.PairDistortion:
 
 def _kappa_nuisance(snap: Snapshot, geometries: list[pairs.PairGeometry], kappa: dict[str, float],
                     pooled: radial.PooledDistortion, options: DistortionOptions,
-                    calibration_options: calibration.CalibrationOptions, pool: PairMap | None = None
-                    ) -> tuple[calibration.Nuisance, dict[tuple[str, str], str]]:
+                    calibration_options: focal_fit.CalibrationOptions, pool: PairMap | None = None
+                    ) -> tuple[focal_fit.Nuisance, dict[tuple[str, str], str]]:
     """The kappas as a nuisance of the focal fit, and the pairs whose focal they leave undetermined
     (of the pairs the calibration can use at all)."""
     jac, not_separable = {}, {}
@@ -115,7 +115,7 @@ def _kappa_nuisance(snap: Snapshot, geometries: list[pairs.PairGeometry], kappa:
             if spread.max() > max_pair_sigma:
                 not_separable[(g.name1, g.name2)] = (f"the lens's uncertainty alone moves the focal by "
                                                      f"{spread.max():.0%}")
-    return calibration.Nuisance(jac, pooled.cov, pooled.index), not_separable
+    return focal_fit.Nuisance(jac, pooled.cov, pooled.index), not_separable
 
 
 def _lens_groups(pd: list[radial.PairDistortion], names: list[str], options: DistortionOptions,
@@ -145,13 +145,13 @@ def _lens_groups(pd: list[radial.PairDistortion], names: list[str], options: Dis
     return lens_group, notes
 
 
-def _inputs(geometries: list[pairs.PairGeometry], not_separable: dict) -> list[calibration.PairInput]:
-    return [calibration.PairInput(g.name1, g.name2, g.F, g.x1, g.x2, g.homography_ratio,
+def _inputs(geometries: list[pairs.PairGeometry], not_separable: dict) -> list[focal_fit.PairInput]:
+    return [focal_fit.PairInput(g.name1, g.name2, g.F, g.x1, g.x2, g.homography_ratio,
                                   not_separable.get((g.name1, g.name2), "")) for g in geometries]
 
 
-def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dict[str, calibration.ImageInput],
-              options: calibration.CalibrationOptions, fundamental_options: FundamentalOptions,
+def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dict[str, focal_fit.ImageInput],
+              options: focal_fit.CalibrationOptions, fundamental_options: FundamentalOptions,
               distortion: DistortionOptions, *, seed: int, progress: bool = False,
               pool: PairMap | None = None) -> LensCalibration:
     """Distortion per image, then the focal calibration of the undistorted pairs (module docstring).
@@ -161,7 +161,7 @@ def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dic
     names = sorted(images_in)
     radial_models = all(snap.images[n].model in RADIAL_MODELS for n in names)
     if not (distortion.enabled and radial_models):
-        calib = calibration.calibrate(_inputs(observed, {}), images_in, options, seed=seed)
+        calib = focal_fit.calibrate(_inputs(observed, {}), images_in, options, seed=seed)
         return LensCalibration(calib, observed, {})
     o = distortion
     if len(names) <= o.few_images and o.block_bootstrap == 0:
@@ -194,7 +194,7 @@ def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dic
         geometries = pairs.estimate_pairs(snap, fundamental_options, seed=seed, progress=progress, kappa=kappa,
                                           reuse=kept, pool=pool, desc="pairs (undistorted)")
         nuisance, not_separable = _kappa_nuisance(snap, geometries, kappa, pooled, o, options, pool)
-        calib = calibration.calibrate(_inputs(geometries, not_separable), images_in, options, seed=seed,
+        calib = focal_fit.calibrate(_inputs(geometries, not_separable), images_in, options, seed=seed,
                                       nuisances=[nuisance])
         return geometries, calib
 
@@ -214,8 +214,8 @@ def calibrate(snap: Snapshot, observed: list[pairs.PairGeometry], images_in: dic
     return LensCalibration(calib, geometries, _lenses(pooled, calib, images_in), pd, notes)
 
 
-def _lenses(pooled: radial.PooledDistortion, calib: calibration.Calibration,
-            images_in: dict[str, calibration.ImageInput]) -> dict[str, ImageLens]:
+def _lenses(pooled: radial.PooledDistortion, calib: focal_fit.Calibration,
+            images_in: dict[str, focal_fit.ImageInput]) -> dict[str, ImageLens]:
     """COLMAP's k1 of every image, at its focal (COLMAP's default start, +-50 %, where none is known)."""
     out = {}
     for n, im in images_in.items():

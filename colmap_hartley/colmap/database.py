@@ -317,7 +317,7 @@ def check_database(path: str | os.PathLike[str], *, timeout: float = 10.0) -> No
     if missing_tables:
         raise DatabaseError(
             f"COLMAP database {p} has an older schema (no {', '.join(missing_tables)}); "
-            "upgrade it with colmap_hartley.database.upgrade_database() or by opening it once "
+            "upgrade it with colmap_hartley.colmap.database.upgrade_database() or by opening it once "
             "with COLMAP >= 4.0, after keeping a copy"
         )
     for table, required in REQUIRED_SCHEMA.items():

@@ -13,11 +13,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 from tqdm import tqdm
 
-from colmap_hartley import fundamental, initial_pair, radial
+from colmap_hartley import initial_pair
+from colmap_hartley.calibrate import radial
 from colmap_hartley.parallel import PairMap
+from colmap_hartley.solver import fundamental
 
 if TYPE_CHECKING:
-    from colmap_hartley.database import Snapshot
+    from colmap_hartley.colmap.database import Snapshot
 
 logger = logging.getLogger(__name__)
 

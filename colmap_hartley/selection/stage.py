@@ -49,7 +49,7 @@ import numpy as np
 import pycolmap
 from scipy.special import fdtrc  # F's survival function (scipy.stats costs 0.3 s to import)
 
-from colmap_hartley.mapping import BA_MIN_RESIDUALS_FOR_THREADS
+from colmap_hartley.colmap.mapping import BA_MIN_RESIDUALS_FOR_THREADS
 from colmap_hartley.validation import check_fields
 
 logger = logging.getLogger(__name__)

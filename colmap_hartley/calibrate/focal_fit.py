@@ -28,8 +28,9 @@ from enum import StrEnum
 import numpy as np
 from scipy.special import chdtri  # the chi-square's inverse survival function (scipy.stats: 0.3 s to import)
 
-from colmap_hartley import geometry, hartley, pairfit
-from colmap_hartley.principal import PrincipalPointMode, PrincipalPointPrior, principal_point_priors
+from colmap_hartley.calibrate import pair_blocks
+from colmap_hartley.calibrate.principal import PrincipalPointMode, PrincipalPointPrior, principal_point_priors
+from colmap_hartley.solver import geometry, hartley
 from colmap_hartley.statuses import describe
 from colmap_hartley.validation import OptionError, check_fields
 
@@ -400,10 +401,10 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
 
     def normal_equations(w):
         M = w[:, None, None] * info
-        return pairfit.normal_equations(slot, M, np.einsum("pij,pj->pi", M, meas - c), G)
+        return pair_blocks.normal_equations(slot, M, np.einsum("pij,pj->pi", M, meas - c), G)
 
     def predicted(theta):
-        return pairfit.at_slots(slot, theta) + c
+        return pair_blocks.at_slots(slot, theta) + c
 
     w = np.ones(P)
     theta = np.zeros(G)

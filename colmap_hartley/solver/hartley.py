@@ -35,7 +35,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from colmap_hartley import geometry
+from colmap_hartley.solver import geometry
 
 
 class Status(StrEnum):
@@ -653,7 +653,7 @@ def uncalibrated_relative_pose(x1, x2, pp1, pp2, *, scale=None,
     """Section 3.3 in full: focal lengths, `cam2_from_cam1` and structure from N >= 8 matches.
 
     Step 1 is the normalised linear F (not robust: for real matches estimate F robustly with
-    `colmap_hartley.fundamental` and call `focal_lengths` and `pose_from_fundamental`).
+    `colmap_hartley.solver.fundamental` and call `focal_lengths` and `pose_from_fundamental`).
     """
     x1, x2 = _check_correspondences(x1, x2)
     if len(x1) < 8 or not (np.all(np.isfinite(x1)) and np.all(np.isfinite(x2))):

@@ -12,8 +12,8 @@ from typing import Literal
 
 import numpy as np
 
-from colmap_hartley.geometry import intrinsics, project, rotation, skew
-from colmap_hartley.geometry import look_at as geometry_look_at
+from colmap_hartley.solver.geometry import intrinsics, project, rotation, skew
+from colmap_hartley.solver.geometry import look_at as geometry_look_at
 
 Kind = Literal["general", "axes_intersect", "parallel_axes", "forward"]
 KINDS: tuple[Kind, ...] = ("general", "axes_intersect", "parallel_axes", "forward")

@@ -1,6 +1,6 @@
 """Export a reconstruction: a coloured PLY point cloud and an offscreen PNG of points and cameras.
 
-Rendering runs in a child process (``python -m colmap_hartley.export POINTS.ply CAMERAS.json OUT.png``)
+Rendering runs in a child process (``python -m colmap_hartley.export.render POINTS.ply CAMERAS.json OUT.png``)
 because open3d's Filament renderer aborts the whole process (SIGABRT) when it finds no usable Vulkan
 driver, instead of raising. The parent tries Filament first (thick lines, round points) and falls back to
 the legacy ``Visualizer(visible=False)``, which uses Mesa's EGL by itself; if both fail the caller gets a
@@ -26,7 +26,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from colmap_hartley import files, geometry
+from colmap_hartley import files
+from colmap_hartley.solver import geometry
 from colmap_hartley.validation import check_fields
 
 if TYPE_CHECKING:  # the rendering child process must not pay for importing pycolmap
@@ -487,7 +488,7 @@ def _serve(width: int, height: int) -> None:
 
 
 class RenderWorker:
-    """A rendering child process started early (``python -m colmap_hartley.export --serve``): open3d's
+    """A rendering child process started early (``python -m colmap_hartley.export.render --serve``): open3d's
     import and Filament's start (about 1.5 s) overlap with extraction and matching instead of
     waiting at the end, and one renderer draws every scene of a collection. When it cannot render
     (no Vulkan driver: Filament aborts the child), `render_png` falls back to one-shot children."""
@@ -499,7 +500,8 @@ class RenderWorker:
         self.width, self.height = width, height
         self.replies: queue.Queue = queue.Queue()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "colmap_hartley.export", "--serve", "--width", str(width), "--height", str(height)],
+            [sys.executable, "-m", "colmap_hartley.export.render", "--serve", "--width", str(width),
+             "--height", str(height)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=_child_env())
 
         def read():
@@ -624,7 +626,7 @@ def render_png(
             if tried_worker and backend == "filament" and worker.proc.poll() is not None:
                 continue  # the worker died in Filament: a fresh child would die the same way
             command = [
-                sys.executable, "-m", "colmap_hartley.export", str(points_path), str(cameras_path),
+                sys.executable, "-m", "colmap_hartley.export.render", str(points_path), str(cameras_path),
                 str(tmp_png), "--width", str(width), "--height", str(height), "--backend", backend,
                 "--caption", str(caption_path),
             ]  # fmt: skip
@@ -658,7 +660,7 @@ def render_png(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Child-process entry point: ``python -m colmap_hartley.export POINTS CAMERAS PNG``."""
+    """Child-process entry point: ``python -m colmap_hartley.export.render POINTS CAMERAS PNG``."""
     parser = argparse.ArgumentParser(description="Render a PLY and camera frusta to a PNG (offscreen).")
     parser.add_argument("points", type=Path, nargs="?", help="PLY point cloud (with colours)")
     parser.add_argument("cameras", type=Path, nargs="?", help="JSON list of cameras: name, width, height, K, R, t")

@@ -1,6 +1,6 @@
 """Radial distortion (COLMAP's SIMPLE_RADIAL k1) from image pairs, before Hartley's focal solver.
 
-numpy only (no pycolmap; OpenCV only through `colmap_hartley.fundamental` for a robust initial F when
+numpy only (no pycolmap; OpenCV only through `colmap_hartley.solver.fundamental` for a robust initial F when
 the caller passes none: the pipeline has one per pair already). The steps, each a function:
 
 1. `estimate_pair`: one radial parameter per image of a pair, jointly with the pair's F, from its
@@ -50,7 +50,8 @@ from enum import StrEnum
 
 import numpy as np
 
-from colmap_hartley import geometry, pairfit
+from colmap_hartley.calibrate import pair_blocks
+from colmap_hartley.solver import geometry
 from colmap_hartley.statuses import describe
 from colmap_hartley.validation import OptionError, check_fields
 
@@ -572,7 +573,7 @@ def estimate_pair(x1: np.ndarray, x2: np.ndarray, size1: tuple[int, int], size2:
 
     # 0. a robust start: F of the observed pixels (the pipeline's MAGSAC F, or computed here)
     if F_init is None:
-        from colmap_hartley import fundamental  # OpenCV's MAGSAC; only when no F is given
+        from colmap_hartley.solver import fundamental  # OpenCV's MAGSAC; only when no F is given
 
         est = fundamental.estimate_fundamental(x1[fin], x2[fin], fundamental.FundamentalOptions(
             max_error=o.init_max_error), seed=seed, refine=False)
@@ -730,13 +731,13 @@ def pool(pairs: list[PairDistortion], names: list[str], options: DistortionOptio
 
         def normal_equations(w):
             M = w[:, None, None] * info
-            H, g = pairfit.normal_equations(slot, M, np.einsum("pij,pj->pi", M, meas), G)
+            H, g = pair_blocks.normal_equations(slot, M, np.einsum("pij,pj->pi", M, meas), G)
             return H + prior * np.eye(G), g
 
         for _ in range(iterations):
             H, g = normal_equations(w)
             new = np.linalg.solve(H, g)
-            r = pairfit.at_slots(slot, new) - meas
+            r = pair_blocks.at_slots(slot, new) - meas
             d2 = np.einsum("pi,pij,pj->p", r, info, r)
             w = 1.0 / (1.0 + d2 / o.pool_cauchy**2)
             done = np.max(np.abs(new - theta)) < 1e-12
@@ -776,7 +777,7 @@ def focal_kappa_jacobian(x1: np.ndarray, x2: np.ndarray, size1: tuple[int, int],
     x1, x2 (observed pixels) undistorted at kappa +- step, F refitted (IRLS on the distorted-frame
     Sampson distance, from the same start), Hartley's focal lengths at the image centres. NaN where a
     shifted solve fails."""
-    from colmap_hartley import hartley
+    from colmap_hartley.solver import hartley
 
     P = _Pair(x1, x2, size1, size2)
     F0, r0 = _fit_F_irls(P, P.undistorted(kappa1, kappa2), 1.0, None, 8)

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import pycolmap
 
-from colmap_hartley import database, polling, retrieval
-from colmap_hartley.retrieval import RetrievalOptions
+from colmap_hartley.colmap import database, polling, retrieval
+from colmap_hartley.colmap.retrieval import RetrievalOptions
 from colmap_hartley.validation import check_fields
 
 logger = logging.getLogger(__name__)

@@ -4,10 +4,10 @@ Reference: S. Bougnoux, "From projective to Euclidean space under any practical 
 self-calibration", ICCV 1998; also Hartley & Zisserman, 2nd ed., exercise in section 19.
 
 This is an independent formulation of the same quantity that Hartley's 1992 algorithm computes
-(`colmap_hartley.hartley`), written directly from the formula; the tests use it to cross-check that solver
+(`colmap_hartley.solver.hartley`), written directly from the formula; the tests use it to cross-check that solver
 and the benchmark compares the two.
 
-Convention (the same as `colmap_hartley.hartley`): ``x2^T F x1 = 0`` with x1, x2 homogeneous pixel
+Convention (the same as `colmap_hartley.solver.hartley`): ``x2^T F x1 = 0`` with x1, x2 homogeneous pixel
 coordinates in image 1 and image 2; principal points ``pp1``, ``pp2`` in pixels; square pixels, zero skew,
 ``K_i = [[f_i, 0, pp_i.x], [0, f_i, pp_i.y], [0, 0, 1]]``.
 

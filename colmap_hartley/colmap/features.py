@@ -30,7 +30,7 @@ from typing import Literal
 
 import pycolmap
 
-from colmap_hartley import database, polling
+from colmap_hartley.colmap import database, polling
 from colmap_hartley.validation import OptionError, check_fields
 
 logger = logging.getLogger(__name__)
