@@ -38,10 +38,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from colmap_hartley.solver import synthetic  # noqa: E402
-from colmap_hartley.colmap import database, features, matching
+from colmap_hartley.colmap import database, features, matching  # noqa: E402
 from colmap_hartley.options import load_options  # noqa: E402
-from colmap_hartley.solver import fundamental, hartley
+from colmap_hartley.solver import fundamental, hartley, synthetic  # noqa: E402
 from colmap_hartley.solver.fundamental import FundamentalOptions  # noqa: E402
 
 VARIANTS = ("magsac", "huber-0.5", "cauchy-0.5", "inliers-only", "default")

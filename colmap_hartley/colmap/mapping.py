@@ -55,13 +55,13 @@ import pycolmap
 from tqdm import tqdm
 
 from colmap_hartley import files
+from colmap_hartley.colmap.bundle_adjustment import BA_MIN_RESIDUALS_FOR_THREADS, BundleSettings, bundle_adjuster
 from colmap_hartley.colmap.database import DatabaseError, ImageRecord, call_colmap, read_images, read_keypoints
 from colmap_hartley.validation import check_fields
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "BA_MIN_RESIDUALS_FOR_THREADS",
     "Mapper",
     "MappingError",
     "MappingOptions",
@@ -74,12 +74,6 @@ __all__ = [
     "run_mapping",
     "write_reconstruction",
 ]
-
-# Bundle adjustments of at least this many residuals use `num_threads` (COLMAP's threshold is
-# 50000): on 2 cores two threads take 0.77-0.85 of one thread's time from 13k residuals on, and
-# 1.2x below 5k (docs/measurements.md, "Seed and mapping").
-BA_MIN_RESIDUALS_FOR_THREADS = 10_000
-
 
 class MappingError(RuntimeError):
     """A reconstruction step could not produce a usable model; ``str(err)`` says why."""
@@ -231,21 +225,15 @@ def build_two_view_reconstruction(
     logger.info("two-view model %s / %s: %d points, mean reprojection error %.3f px before BA",
                 name1, name2, len(points3D), rec.compute_mean_reprojection_error())
 
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = refine_focal
-    options.refine_principal_point = False
-    options.refine_extra_params = refine_extra_params
-    options.print_summary = False
-    options.ceres.solver_options.num_threads = num_threads
-    options.ceres.min_num_residuals_for_cpu_multi_threading = BA_MIN_RESIDUALS_FOR_THREADS
-    options.ceres.solver_options.max_num_iterations = max_num_iterations
     config = pycolmap.BundleAdjustmentConfig()
     config.add_image(image_id1)
     config.add_image(image_id2)
     # Camera 1 is the world frame: keep it, and fix the scale with one coordinate of camera 2.
     config.set_constant_rig_from_world_pose(objs[0][3].frame_id)
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    settings = BundleSettings(refine_focal_length=refine_focal, refine_extra_params=refine_extra_params,
+                              max_num_iterations=max_num_iterations)
+    summary = bundle_adjuster(rec, config, settings, num_threads=num_threads).solve()
     if not summary.is_solution_usable():
         raise MappingError(f"two-view bundle adjustment failed for {name1} / {name2}: {summary.brief_report()}")
     rec.update_point_3d_errors()

@@ -49,7 +49,8 @@ import numpy as np
 import pycolmap
 from scipy.special import fdtrc  # F's survival function (scipy.stats costs 0.3 s to import)
 
-from colmap_hartley.colmap.mapping import BA_MIN_RESIDUALS_FOR_THREADS
+from colmap_hartley.colmap.bundle_adjustment import BA_MIN_RESIDUALS_FOR_THREADS, BundleSettings, Loss, bundle_adjuster
+from colmap_hartley.serialize import jsonable
 from colmap_hartley.validation import check_fields
 
 logger = logging.getLogger(__name__)
@@ -73,13 +74,6 @@ __all__ = [
     "split_cameras",
     "trim_outliers",
 ]
-
-
-class Loss(StrEnum):
-    TRIVIAL = "trivial"
-    CAUCHY = "cauchy"
-    HUBER = "huber"
-    SOFT_L1 = "soft_l1"
 
 
 class Choice(StrEnum):
@@ -319,10 +313,6 @@ def shared_camera_groups(rec: pycolmap.Reconstruction) -> dict[int, list[int]]:
 # ------------------------------------------------------------------------------------------ refine
 
 
-_LOSSES = {Loss.TRIVIAL: pycolmap.LossFunctionType.TRIVIAL, Loss.CAUCHY: pycolmap.LossFunctionType.CAUCHY,
-           Loss.HUBER: pycolmap.LossFunctionType.HUBER, Loss.SOFT_L1: pycolmap.LossFunctionType.SOFT_L1}
-
-
 @dataclass
 class Fit:
     """One refinement of one candidate model, and what the tests need of it."""
@@ -360,26 +350,16 @@ def _variable_params(camera: pycolmap.Camera, refine_focal: bool, refine_pp: boo
 
 def _bundle_adjust(rec: pycolmap.Reconstruction, *, refine_pp: bool, constant_cameras=(),
                    options: SelectionOptions, num_threads: int, covariance: bool = False):
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_focal_length = True
-    ba.refine_principal_point = refine_pp
-    ba.refine_extra_params = options.refine_extra_params
-    ba.print_summary = False
-    ba.ceres.loss_function_type = _LOSSES[options.loss]
-    ba.ceres.loss_function_scale = options.loss_scale
-    ba.ceres.solver_options.num_threads = num_threads
-    ba.ceres.min_num_residuals_for_cpu_multi_threading = BA_MIN_RESIDUALS_FOR_THREADS
-    ba.ceres.solver_options.max_num_iterations = options.max_num_iterations
-    ba.ceres.solver_options.function_tolerance = options.tolerance
-    ba.ceres.solver_options.gradient_tolerance = options.tolerance
-    ba.ceres.solver_options.parameter_tolerance = options.tolerance
+    settings = BundleSettings(refine_principal_point=refine_pp, refine_extra_params=options.refine_extra_params,
+                              max_num_iterations=options.max_num_iterations, tolerance=options.tolerance,
+                              loss=options.loss, loss_scale=options.loss_scale)
     config = pycolmap.BundleAdjustmentConfig()
     for iid in rec.reg_image_ids():
         config.add_image(iid)
     for cid in constant_cameras:
         config.set_constant_cam_intrinsics(int(cid))
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, rec)
+    adjuster = bundle_adjuster(rec, config, settings, num_threads=num_threads)
     summary = adjuster.solve()
     cov = None
     if covariance and summary.is_solution_usable():
@@ -509,19 +489,7 @@ class Decision:
 
     def to_json(self) -> dict:
         return {"what": self.what, "subject": self.subject, "choice": self.choice.value, "why": self.why,
-                "stats": _jsonable(self.stats), "seconds": round(self.seconds, 3)}
-
-
-def _jsonable(v):
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, (np.floating, float)):
-        return None if not math.isfinite(float(v)) else float(v)
-    if isinstance(v, (np.integer, np.bool_)):
-        return v.item()
-    return v
+                "stats": jsonable(self.stats), "seconds": round(self.seconds, 3)}
 
 
 def _focal(cam: pycolmap.Camera) -> float:
@@ -728,8 +696,8 @@ class Selection:
         return [c for d in self.decisions for c in d.freed]
 
     def to_json(self) -> dict:
-        return {"decisions": [d.to_json() for d in self.decisions], "mapper": _jsonable(self.mapper),
-                "outliers_removed": _jsonable(self.trimmed), "seconds": round(self.seconds, 3)}
+        return {"decisions": [d.to_json() for d in self.decisions], "mapper": jsonable(self.mapper),
+                "outliers_removed": jsonable(self.trimmed), "seconds": round(self.seconds, 3)}
 
 
 def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num_threads: int, seed: int,
