@@ -37,6 +37,7 @@ from colmap_hartley import files, initial_pair, scenes
 from colmap_hartley.calibrate import focal_fit, pairs
 from colmap_hartley.calibrate import stage as calibrate_stage
 from colmap_hartley.colmap import database, features, mapping, matching
+from colmap_hartley.colmap.conventions import default_focal
 from colmap_hartley.export import render as export
 from colmap_hartley.options import InitOptions, as_dict
 from colmap_hartley.parallel import PairMap, one_blas_thread
@@ -225,11 +226,6 @@ def calibrate(snap: database.Snapshot, observed: list[pairs.PairGeometry],
                        "ill-conditioned, see report.json); they keep COLMAP's default guess 1.2 x max(w, h) "
                        "and its bundle adjustment decides", len(unknown), len(images_in))
     return result
-
-
-def default_focal(width: int, height: int) -> float:
-    """COLMAP's starting focal length for a camera without EXIF."""
-    return 1.2 * max(width, height)
 
 
 def _seed_focal_of(calib: focal_fit.Calibration, images_in: dict) -> Callable[[str], float]:

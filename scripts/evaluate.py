@@ -58,6 +58,7 @@ import pycolmap  # noqa: E402
 from colmap_hartley import pipeline  # noqa: E402
 from colmap_hartley.calibrate.focal_fit import FocalStatus  # noqa: E402
 from colmap_hartley.colmap import database, features, mapping, matching  # noqa: E402
+from colmap_hartley.colmap.conventions import default_focal  # noqa: E402
 from colmap_hartley.options import as_dict, load_options  # noqa: E402
 from colmap_hartley.statuses import describe  # noqa: E402
 
@@ -286,7 +287,7 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
             res["timings_s"] = dict(report.timings_s)
             for n, v in report.images.items():
                 f0 = v.focal_init
-                res["focal_before"][n] = f0 if f0 is not None else pipeline.default_focal(*sizes[n])
+                res["focal_before"][n] = f0 if f0 is not None else default_focal(*sizes[n])
                 res["focal_status"][n] = describe(v.focal_status, v.focal_detail)
                 res["focal_ok"][n] = v.focal_status is FocalStatus.OK
                 res["focal_sigma"][n] = v.focal_sigma if v.focal_init is not None else None

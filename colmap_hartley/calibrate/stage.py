@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from colmap_hartley.calibrate import focal_fit, pairs, radial
 from colmap_hartley.calibrate.radial import DistortionOptions, DistortionStatus
+from colmap_hartley.colmap.conventions import RADIAL_MODELS, default_focal
 from colmap_hartley.parallel import PairMap
 from colmap_hartley.statuses import describe
 
@@ -39,10 +40,6 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 __all__ = ["ImageLens", "LensCalibration", "calibrate"]
-
-#: Camera models whose parameters hold the radial term k1 right after f, cx, cy.
-RADIAL_MODELS = ("SIMPLE_RADIAL", "RADIAL")
-
 
 @dataclass
 class ImageLens:
@@ -69,11 +66,6 @@ class LensCalibration:
     lenses: dict[str, ImageLens]  # empty when no distortion was estimated
     pairs: list[radial.PairDistortion] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)  # lens sharing, for the report
-
-
-def default_focal(width: int, height: int) -> float:
-    """COLMAP's starting focal length for a camera without EXIF."""
-    return 1.2 * max(width, height)
 
 
 def _size(snap: Snapshot, name: str) -> tuple[int, int]:

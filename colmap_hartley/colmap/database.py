@@ -63,6 +63,7 @@ import numpy as np
 import pycolmap
 
 from colmap_hartley import files
+from colmap_hartley.colmap.conventions import RADIAL_MODELS
 
 logger = logging.getLogger(__name__)
 
@@ -1204,7 +1205,7 @@ def _write_k1(conn: sqlite3.Connection, p: Path, k1: Mapping[int, float]) -> Non
         model_id, params_blob, prior = conn.execute(
             "SELECT model, params, prior_focal_length FROM cameras WHERE camera_id = ?", (cam_id,)).fetchone()
         model = _model_name(model_id)
-        if prior or model not in ("SIMPLE_RADIAL", "RADIAL"):
+        if prior or model not in RADIAL_MODELS:
             continue
         params = np.frombuffer(params_blob, dtype="<f8").copy()
         params[3] = float(k1[cam_id])
