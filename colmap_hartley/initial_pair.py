@@ -11,10 +11,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
-import cv2
 import numpy as np
 
 from colmap_hartley.solver import geometry, hartley
+from colmap_hartley.solver.fundamental import homography_ratio
 from colmap_hartley.statuses import describe
 from colmap_hartley.validation import check_fields
 
@@ -80,14 +80,6 @@ class SeedCandidate:
 class SeedChoice:
     seed: SeedCandidate | None  # the best candidate that passed, else None
     candidates: list[SeedCandidate]  # every candidate evaluated, in the order evaluated
-
-
-def homography_ratio(x1: np.ndarray, x2: np.ndarray, max_error: float) -> float:
-    """Fraction of the pair's F-inliers that one homography also explains."""
-    if len(x1) < 8:
-        return 1.0
-    H, mask = cv2.findHomography(x1, x2, cv2.RANSAC, 2.0 * max_error, maxIters=2000, confidence=0.999)
-    return float(mask.sum()) / len(x1) if H is not None else 0.0
 
 
 def _reprojection_errors(K1, K2, R, t, X, x1, x2) -> np.ndarray:

@@ -13,7 +13,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 from tqdm import tqdm
 
-from colmap_hartley import initial_pair
 from colmap_hartley.calibrate import radial
 from colmap_hartley.parallel import PairMap
 from colmap_hartley.solver import fundamental
@@ -76,7 +75,7 @@ def _fit(task: tuple) -> tuple | None:
     if not est.ok:
         return None
     m = est.inlier_mask
-    return est.F, m, est.stats, initial_pair.homography_ratio(x1[m], x2[m], options.max_error)
+    return est.F, m, est.stats, fundamental.homography_ratio(x1[m], x2[m], options.max_error)
 
 
 def estimate_pairs(snapshot: Snapshot, options: fundamental.FundamentalOptions, *, seed: int,

@@ -29,6 +29,7 @@ __all__ = [
     "FundamentalOptions",
     "Status",
     "estimate_fundamental",
+    "homography_ratio",
     "refine_fundamental",
     "sampson_distances",
 ]
@@ -241,3 +242,11 @@ def estimate_fundamental(x1: np.ndarray, x2: np.ndarray, options: FundamentalOpt
     stats = FitStats(n, int(inl.sum()), float(inl.sum()) / n, float(np.sqrt(np.mean(r**2))), sigma, refined,
                      time.perf_counter() - t0)
     return FundamentalEstimate(F=F, inlier_mask=mask, num_inliers=int(inl.sum()), stats=stats)
+
+
+def homography_ratio(x1: np.ndarray, x2: np.ndarray, max_error: float) -> float:
+    """Fraction of the pair's F-inliers that one homography also explains."""
+    if len(x1) < 8:
+        return 1.0
+    H, mask = cv2.findHomography(x1, x2, cv2.RANSAC, 2.0 * max_error, maxIters=2000, confidence=0.999)
+    return float(mask.sum()) / len(x1) if H is not None else 0.0
