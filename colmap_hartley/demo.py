@@ -125,7 +125,7 @@ class DemoScene:
 
 
 @dataclass(frozen=True)
-class _Face:
+class Face:
     """A textured planar rectangle ``origin + a * u + b * v`` for ``u, v`` in [0, 1]."""
 
     origin: np.ndarray
@@ -189,7 +189,7 @@ def make_demo_scene(
             logger.info("Removing %s left from an earlier demo scene", stale)
             stale.unlink()
     for cam in cameras:
-        image = _render(faces, cam)
+        image = render(faces, cam)
         if not cv2.imwrite(str(image_dir / cam.name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
             raise OSError(f"Could not write {image_dir / cam.name}")
 
@@ -244,7 +244,7 @@ def principal_point_epipolar_distance(cam1: CameraTruth, cam2: CameraTruth) -> f
 # Scene
 
 
-def _make_texture(rng: np.random.Generator, size_u: float, size_v: float) -> np.ndarray:
+def make_texture(rng: np.random.Generator, size_u: float, size_v: float) -> np.ndarray:
     """A random texture of overlapping shapes for a face of the given size in world units."""
     cols = max(16, int(round(size_u * _TEXELS_PER_UNIT)))
     rows = max(16, int(round(size_v * _TEXELS_PER_UNIT)))
@@ -285,7 +285,7 @@ def _make_texture(rng: np.random.Generator, size_u: float, size_v: float) -> np.
 
 def _box_faces(
     rng: np.random.Generator, centre_xy: tuple[float, float], size: tuple[float, float, float], yaw_deg: float
-) -> list[_Face]:
+) -> list[Face]:
     """Top and four side faces of a box standing on the floor."""
     sx, sy, sz = size
     c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
@@ -301,11 +301,11 @@ def _box_faces(
         (corner + ez, ex, ey),
     ]
     return [
-        _Face(o, a, b, _make_texture(rng, np.linalg.norm(a), np.linalg.norm(b))) for o, a, b in sides
+        Face(o, a, b, make_texture(rng, np.linalg.norm(a), np.linalg.norm(b))) for o, a, b in sides
     ]
 
 
-def _build_scene(rng: np.random.Generator) -> list[_Face]:
+def _build_scene(rng: np.random.Generator) -> list[Face]:
     """The room corner and its six boxes (fixed layout; textures from ``rng``)."""
     faces = []
     for origin, a, b in [
@@ -314,7 +314,7 @@ def _build_scene(rng: np.random.Generator) -> list[_Face]:
         ((-3.0, -1.0, 0.0), (0.0, 3.5, 0.0), (0.0, 0.0, 2.5)),  # left wall
     ]:
         a, b = np.array(a), np.array(b)
-        faces.append(_Face(np.array(origin), a, b, _make_texture(rng, np.linalg.norm(a), np.linalg.norm(b))))
+        faces.append(Face(np.array(origin), a, b, make_texture(rng, np.linalg.norm(a), np.linalg.norm(b))))
     # Boxes of several sizes and heights: depth structure, so that no plane explains most matches.
     faces += _box_faces(rng, (-1.3, 0.9), (1.2, 1.0, 1.1), 20.0)
     faces += _box_faces(rng, (1.2, 1.4), (0.9, 0.8, 1.8), -15.0)
@@ -394,7 +394,7 @@ def _sky(ray_matrix: np.ndarray, w: int, h: int) -> np.ndarray:
     return (1 - weight) * np.float32([0.86, 0.88, 0.90]) + weight * np.float32([0.62, 0.74, 0.90])
 
 
-def _candidate_pixels(face: _Face, R: np.ndarray, t: np.ndarray, K: np.ndarray, w: int, h: int) -> np.ndarray:
+def _candidate_pixels(face: Face, R: np.ndarray, t: np.ndarray, K: np.ndarray, w: int, h: int) -> np.ndarray:
     """Flat indices of the pixels that may see ``face``: its projected bounding box.
 
     All pixels if the face reaches behind the camera (its projection is then unbounded).
@@ -424,7 +424,7 @@ def _sample(texture: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out.reshape(-1, 3)[:n]
 
 
-def _render(faces: list[_Face], cam: CameraTruth, supersample: int = _SUPERSAMPLE) -> np.ndarray:
+def render(faces: list[Face], cam: CameraTruth, supersample: int = _SUPERSAMPLE) -> np.ndarray:
     """Ray-cast ``faces`` into an RGB uint8 image of ``cam``'s size.
 
     Rays go through supersampled pixel centres, then 2x2 (etc.) blocks are averaged; with COLMAP's

@@ -70,9 +70,9 @@ def test_truth_projects_where_the_renderer_draws(scene: demo.DemoScene) -> None:
     for cam in scene.cameras.values():
         # Fronto-parallel (camera x, y axes) and tilted by 45 deg.
         for axis_u, axis_v in [(cam.R[0], cam.R[1]), (np.array([1.0, 0, 0]), np.array([0, 0.7, -0.7]))]:
-            image = demo._render([demo._Face(origin, axis_u, axis_v, texture)], cam).astype(float)
+            image = demo.render([demo.Face(origin, axis_u, axis_v, texture)], cam).astype(float)
             # The same face without its blob: the difference is the blob alone.
-            blank = demo._render([demo._Face(origin, axis_u, axis_v, 0 * texture)], cam).astype(float)
+            blank = demo.render([demo.Face(origin, axis_u, axis_v, 0 * texture)], cam).astype(float)
             weight = (image - blank).sum(axis=2)
             ys, xs = np.mgrid[0 : cam.height, 0 : cam.width] + 0.5
             centroid = np.array([(xs * weight).sum(), (ys * weight).sum()]) / weight.sum()

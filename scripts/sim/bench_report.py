@@ -1,0 +1,181 @@
+"""Tables and plots of bench results: claims, coverage and sharpness of the sigmas, decision error rates."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+BAD = math.log(1.1)  # an "ok" claim more than 10 % off
+
+
+def _claims(rows: list[dict], key: str = "focal", sigma: str = "sigma", status: str | None = "status") -> list:
+    """(stratum, |log error|, sigma) of every claim: status "ok" (or any finite sigma when status is None)."""
+    out = []
+    for r in rows:
+        for im in r["images"].values():
+            f, s = im.get(key), im.get(sigma)
+            if f is None or s is None or not s > 0:
+                continue
+            if status is not None and im.get(status) != "ok":
+                continue
+            out.append((r["spec"]["stratum"], abs(math.log(f / im["true_focal"])), s))
+    return out
+
+
+def claim_table(rows: list[dict], key="focal", sigma="sigma", status="status") -> list[dict]:
+    """Per stratum and overall: images, claims, coverage at 2 sigma, share more than 10 % off, median
+    |error| / sigma, median |error|."""
+    claims = _claims(rows, key, sigma, status)
+    images = defaultdict(int)
+    collections = defaultdict(int)
+    for r in rows:
+        images[r["spec"]["stratum"]] += len(r["images"])
+        collections[r["spec"]["stratum"]] += 1
+    table = []
+    for stratum in sorted(images) + ["all"]:
+        c = [x for x in claims if stratum == "all" or x[0] == stratum]
+        n_img = sum(images.values()) if stratum == "all" else images[stratum]
+        n_col = sum(collections.values()) if stratum == "all" else collections[stratum]
+        e = np.array([x[1] for x in c])
+        s = np.array([x[2] for x in c])
+        table.append({"stratum": stratum, "collections": n_col, "images": n_img, "claims": len(c),
+                      "claims_per_image": len(c) / max(n_img, 1),
+                      "coverage_2sigma": float(np.mean(e <= 2 * s)) if len(c) else None,
+                      "off_10pct": float(np.mean(e > BAD)) if len(c) else None,
+                      "median_err_over_sigma": float(np.median(e / s)) if len(c) else None,
+                      "median_err": float(np.median(e)) if len(c) else None,
+                      "median_sigma": float(np.median(s)) if len(c) else None})
+    return table
+
+
+def sharing_table(rows: list[dict]) -> list[dict]:
+    """Camera sharing over pairs of images of one size: false merges among different cameras, missed
+    merges among images of one camera."""
+    acc = defaultdict(lambda: defaultdict(int))
+    for r in rows:
+        for k, v in r.get("sharing", {}).items():
+            acc[r["spec"]["stratum"]][k] += v
+            acc["all"][k] += v
+    out = []
+    for stratum in sorted(k for k in acc if k != "all") + ["all"]:
+        a = acc[stratum]
+        diff, same = a["diff_merged"] + a["diff_apart"], a["same_merged"] + a["same_apart"]
+        out.append({"stratum": stratum, "different_pairs": diff,
+                    "false_merge_rate": a["diff_merged"] / diff if diff else None,
+                    "same_pairs": same, "missed_merge_rate": a["same_apart"] / same if same else None})
+    return out
+
+
+def lens_table(rows: list[dict], significant: float = 0.02) -> list[dict]:
+    """The lens decision per image: a kappa kept (status ok) against |true k1| >= `significant`."""
+    acc = defaultdict(lambda: defaultdict(int))
+    for r in rows:
+        for im in r["images"].values():
+            st = im.get("k1_status")
+            if st is None:
+                continue
+            truth = abs(im["true_k1"]) >= significant
+            kept = st == "ok" and im.get("k1") not in (None, 0.0)
+            for s in (r["spec"]["stratum"], "all"):
+                acc[s][("lens" if truth else "nolens", "kept" if kept else "zero")] += 1
+    out = []
+    for stratum in sorted(k for k in acc if k != "all") + ["all"]:
+        a = acc[stratum]
+        lens, nolens = a[("lens", "kept")] + a[("lens", "zero")], a[("nolens", "kept")] + a[("nolens", "zero")]
+        out.append({"stratum": stratum, "with_lens": lens, "missed_rate": a[("lens", "zero")] / lens if lens else None,
+                    "without_lens": nolens, "false_rate": a[("nolens", "kept")] / nolens if nolens else None})
+    return out
+
+
+def pair_table(rows: list[dict]) -> list[dict]:
+    """Pairs called usable ("ok"): the share with a focal more than 10 % off or outside 3 of its sigmas."""
+    acc = defaultdict(lambda: [0, 0, 0, 0])
+    for r in rows:
+        for p in r.get("pairs", []):
+            e = [x for x in (p.get("err1"), p.get("err2")) if x is not None]
+            if not e:
+                continue
+            off = max(abs(x) for x in e) > BAD
+            s = [x for x in (p.get("sigma1"), p.get("sigma2")) if x is not None]
+            outside = bool(s) and any(abs(x) > 3 * y for x, y in zip(e, s))
+            for k in (r["spec"]["stratum"], "all"):
+                a = acc[k]
+                if p["status"] == "ok":
+                    a[0] += 1
+                    a[1] += off
+                    a[2] += outside
+                else:
+                    a[3] += 1
+    return [{"stratum": k, "usable": a[0], "usable_off_10pct": a[1] / a[0] if a[0] else None,
+             "usable_outside_3sigma": a[2] / a[0] if a[0] else None, "rejected": a[3]}
+            for k, a in sorted(acc.items(), key=lambda kv: (kv[0] == "all", kv[0]))]
+
+
+def _fmt(v, pct=False):
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{100 * v:.1f} %" if pct else f"{v:.2f}"
+    return str(v)
+
+
+def markdown(table: list[dict], pct: tuple[str, ...] = ()) -> str:
+    if not table:
+        return "(no rows)\n"
+    keys = list(table[0])
+    lines = ["| " + " | ".join(keys) + " |", "|" + " --- |" * len(keys)]
+    for row in table:
+        lines.append("| " + " | ".join(_fmt(row[k], k in pct) for k in keys) + " |")
+    return "\n".join(lines) + "\n"
+
+
+PCT = ("claims_per_image", "coverage_2sigma", "off_10pct", "median_err", "median_sigma", "false_merge_rate",
+       "missed_merge_rate", "missed_rate", "false_rate", "usable_off_10pct", "usable_outside_3sigma")
+
+
+def _plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("focal", "sigma", "status", "before mapping (status ok)")]
+    if any("focal_final_sigma" in im for r in rows for im in r["images"].values()):
+        panels.append(("focal_final", "focal_final_sigma", None, "after mapping"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 5), squeeze=False)
+    for ax, (key, sig, st, title) in zip(axes[0], panels):
+        c = _claims(rows, key, sig, st)
+        if c:
+            e, s = np.array([x[1] for x in c]), np.array([x[2] for x in c])
+            ax.loglog(s, np.maximum(e, 1e-5), ".", ms=3, alpha=0.4)
+            lo, hi = max(min(s.min(), e[e > 0].min() if (e > 0).any() else 1e-4), 1e-5), max(s.max(), e.max())
+            ax.plot([lo, hi], [lo, hi], "k-", lw=1, label="error = sigma")
+            ax.plot([lo, hi], [2 * lo, 2 * hi], "k--", lw=1, label="2 sigma")
+            ax.legend()
+        ax.set_xlabel("reported sigma (relative)")
+        ax.set_ylabel("|error| (relative, log f)")
+        ax.set_title(f"{title}: {len(c)} claims")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(rows: list[dict], out: Path) -> dict:
+    """bench.md (the tables), bench.json (the same numbers) and sigma.png under `out`."""
+    out.mkdir(parents=True, exist_ok=True)
+    tables = {"focal before mapping (ok)": claim_table(rows), "camera sharing": sharing_table(rows),
+              "lens": lens_table(rows), "pairs": pair_table(rows)}
+    if any("focal_final_sigma" in im for r in rows for im in r["images"].values()):
+        tables["focal after mapping"] = claim_table(rows, "focal_final", "focal_final_sigma", None)
+    errors = [r for r in rows if r.get("error")]
+    text = [f"# Bench: {len(rows)} collections ({len(errors)} with an error)\n"]
+    for name, t in tables.items():
+        text.append(f"## {name}\n\n{markdown(t, PCT)}")
+    (out / "bench.md").write_text("\n".join(text))
+    (out / "bench.json").write_text(json.dumps(tables, indent=1))
+    _plot(rows, out / "sigma.png")
+    return tables

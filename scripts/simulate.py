@@ -1,0 +1,100 @@
+#!/usr/bin/env python
+"""The simulation bench: collections with exact truth, every decision and sigma scored against it.
+
+    .venv/bin/python scripts/simulate.py run --level matches --count 2000 --out bench/matches.jsonl
+    .venv/bin/python scripts/simulate.py run --level images --count 100 --out bench/images.jsonl
+    .venv/bin/python scripts/simulate.py report bench/matches.jsonl [bench/images.jsonl ...] --out docs/bench
+
+Levels:
+  matches  projected 3D points with pixel noise, outliers and clustered (SIFT-like) density, through the
+           calibration stage alone (robust F, lens, Hartley's focal lengths, camera sharing): seconds each.
+  images   rendered scenes through the whole `init` (extraction to model selection): about a minute each.
+
+Every collection is drawn from its seed alone (`--first` is the first seed); a collection's stratum (scene
+shape, or one of the special strata: identical photos, pure rotation, a plane) and every other parameter
+are drawn and recorded with its row. `run` appends one JSON line per collection and skips seeds already in
+the file: an interrupted run resumes. `report` writes the tables per stratum (markdown) and the plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE / "sim"))
+sys.path.insert(0, str(HERE.parent))
+
+
+def _score(level: str, seed: int, stratum: str | None) -> dict:
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if level == "matches":
+        from run_matches import score_collection
+    else:
+        from run_images import score_collection
+    return score_collection(seed, stratum)
+
+
+def _done(path: Path) -> set[int]:
+    if not path.exists():
+        return set()
+    seen = set()
+    for line in path.read_text().splitlines():
+        try:
+            seen.add(int(json.loads(line)["seed"]))
+        except (ValueError, KeyError):
+            continue  # a line cut off by an interrupt: its seed runs again
+    return seen
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    seeds = [s for s in range(args.first, args.first + args.count) if s not in _done(out)]
+    bar = tqdm(total=len(seeds), desc=f"bench ({args.level})", unit="collection", disable=args.quiet)
+    with out.open("a") as fh, ProcessPoolExecutor(args.workers) as pool:
+        futures = {pool.submit(_score, args.level, s, args.stratum): s for s in seeds}
+        for fut in as_completed(futures):
+            row = fut.result()
+            fh.write(json.dumps(row) + "\n")
+            fh.flush()
+            bar.update(1)
+    bar.close()
+    return 0
+
+
+def report(args) -> int:
+    from bench_report import write_report
+
+    rows = [json.loads(line) for p in args.results for line in Path(p).read_text().splitlines() if line.strip()]
+    write_report(rows, Path(args.out))
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="score collections (resumable)")
+    r.add_argument("--level", choices=["matches", "images"], default="matches")
+    r.add_argument("--count", type=int, default=100)
+    r.add_argument("--first", type=int, default=0, help="first seed")
+    r.add_argument("--stratum", default=None, help="only this stratum (default: drawn per collection)")
+    r.add_argument("--workers", type=int, default=2)
+    r.add_argument("--out", default="bench/matches.jsonl")
+    r.add_argument("-q", "--quiet", action="store_true")
+    s = sub.add_parser("report", help="tables and plots of result files")
+    s.add_argument("results", nargs="+")
+    s.add_argument("--out", default="bench/report")
+    args = p.parse_args(argv)
+    return run(args) if args.command == "run" else report(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
