@@ -23,7 +23,7 @@ from colmap_hartley.colmap.matching import MatchingOptions
 from colmap_hartley.export.render import ExportOptions
 from colmap_hartley.initial_pair import InitialPairOptions
 from colmap_hartley.scenes import SceneOptions
-from colmap_hartley.selection.stage import SelectionOptions
+from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.solver.fundamental import FundamentalOptions
 from colmap_hartley.validation import OptionError, check_fields
 

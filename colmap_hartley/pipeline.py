@@ -43,6 +43,7 @@ from colmap_hartley.options import InitOptions, as_dict
 from colmap_hartley.parallel import PairMap, one_blas_thread
 from colmap_hartley.report import REPORT_NAME, CollectionReport, Report, build_report
 from colmap_hartley.selection import stage as model_selection
+from colmap_hartley.selection.cameras import reassign_cameras
 
 logger = logging.getLogger(__name__)
 
@@ -302,7 +303,7 @@ def _write_split(db_path: Path, model: pycolmap.Reconstruction) -> pycolmap.Reco
             for im in ims:
                 camera_of[im.image_id] = ids[im.name]
                 cameras[ids[im.name]] = model.cameras[im.camera_id]
-    return model_selection.reassign_cameras(model, cameras, camera_of)
+    return reassign_cameras(model, cameras, camera_of)
 
 
 def select(db_path: Path, output: Path, result: mapping.MappingResult, options: InitOptions,

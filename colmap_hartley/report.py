@@ -21,6 +21,8 @@ from colmap_hartley.calibrate.radial import PairDistortion
 from colmap_hartley.calibrate.stage import ImageLens, LensCalibration
 from colmap_hartley.initial_pair import SeedChoice
 from colmap_hartley.scenes import SceneSplit
+from colmap_hartley.selection.decisions import DecisionKind
+from colmap_hartley.selection.principal_points import CameraVerdict
 from colmap_hartley.selection.stage import Selection
 from colmap_hartley.statuses import describe
 
@@ -51,7 +53,7 @@ class ImageSummary:
     lens: ImageLens | None = None  # radial distortion before mapping (None: not estimated)
     principal_point: PrincipalPointPrior | None = None  # where focal_init assumes it
     final: dict | None = None  # after mapping (largest model holding it): pp, k1, camera_id
-    pp_decision: dict | None = None  # the selection's verdict on its camera's principal point
+    pp_decision: CameraVerdict | None = None  # the selection's verdict on its camera's principal point
 
     def to_json(self) -> dict:
         out = {"camera_id": self.camera_id, "width": self.width, "height": self.height,
@@ -70,8 +72,8 @@ class ImageSummary:
         fin = self.final or {}
         out.update({"pp_final": None if "pp" not in fin else [round(v, 3) for v in fin["pp"]],
                     "k1_final": _fin(fin.get("k1"), 5),
-                    "pp_freed": None if self.pp_decision is None else self.pp_decision["free"],
-                    "pp_why": None if self.pp_decision is None else self.pp_decision["why"]})
+                    "pp_freed": None if self.pp_decision is None else self.pp_decision.free,
+                    "pp_why": None if self.pp_decision is None else self.pp_decision.why})
         return out
 
 
@@ -260,8 +262,8 @@ def build_report(*, database: Path, backup: Path | None, output: Path, images: d
     calibration stage's, `model_summaries` `mapping.model_summary` of every model, `selection` the
     model selection after mapping."""
     calibration = lens.calibration
-    pp_verdicts = {c["camera_id"]: c for d in (selection.decisions if selection else [])
-                   if d.what == "principal_points" for c in d.stats["per_camera"]}
+    pp_verdicts = {c.camera_id: c for d in (selection.decisions if selection else [])
+                   if d.what is DecisionKind.PRINCIPAL_POINTS for c in d.stats.per_camera}
     final: dict[str, dict] = {}
     for i in sorted(model_summaries, key=lambda k: -model_summaries[k]["num_reg_images"]):
         for name, v in model_summaries[i]["images"].items():

@@ -7,10 +7,18 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_hartley.selection import stage as S
-from colmap_hartley.selection.stage import Choice
+from colmap_hartley.selection.camera_sharing import select_cameras
+from colmap_hartley.selection.cameras import reassign_cameras, split_cameras
+from colmap_hartley.selection.decisions import Choice, DecisionKind
+from colmap_hartley.selection.mapper import MapperRun, ModelSize
+from colmap_hartley.selection.observations import TrimStats, observations, residuals, trim_outliers
+from colmap_hartley.selection.options import SelectionOptions
+from colmap_hartley.selection.principal_points import select_principal_points
+from colmap_hartley.selection.refine import Fit, refine
+from colmap_hartley.selection.stage import Selection, SelectionStage, Staged
+from colmap_hartley.selection.statistics import nested_test
 
-OPTIONS = S.SelectionOptions()
+OPTIONS = SelectionOptions()
 
 W, H = 1024, 768
 
@@ -100,40 +108,40 @@ def quiet():
 
 def test_split_and_merge_keep_the_model():
     rec = synthetic([1100.0] * 5, noise=0.0)
-    obs = S.observations(rec)
-    r0 = S.residuals(rec, obs)
-    sp = S.split_cameras(rec)
+    obs = observations(rec)
+    r0 = residuals(rec, obs)
+    sp = split_cameras(rec)
     assert sp.num_cameras() == 5 and sp.num_rigs() == 5 and sp.num_reg_images() == 5
     assert sp.num_points3D() == rec.num_points3D()
-    assert np.nanmax(np.abs(S.residuals(sp, obs) - r0)) < 1e-9
+    assert np.nanmax(np.abs(residuals(sp, obs) - r0)) < 1e-9
     # cameras re-numbered (the database's new ids after a split) keep the model too
     ids = {i: 100 + i for i in sp.images}
-    renamed = S.reassign_cameras(sp, {100 + i: sp.cameras[sp.images[i].camera_id] for i in sp.images}, ids)
+    renamed = reassign_cameras(sp, {100 + i: sp.cameras[sp.images[i].camera_id] for i in sp.images}, ids)
     assert sorted(renamed.cameras) == [101, 102, 103, 104, 105]
-    assert np.nanmax(np.abs(S.residuals(renamed, obs) - r0)) < 1e-9
+    assert np.nanmax(np.abs(residuals(renamed, obs) - r0)) < 1e-9
 
 
 def test_nested_test_numbers():
-    small = S.Fit("a", None, rss=1100.0, num_observations=1000, num_intrinsics=2, num_structure=900, seconds=0,
-                  usable=True)
-    large = S.Fit("b", None, rss=1000.0, num_observations=1000, num_intrinsics=12, num_structure=900, seconds=0,
-                  usable=True)
-    t = S.nested_test(small, large)
+    small = Fit("a", None, rss=1100.0, num_observations=1000, num_intrinsics=2, num_structure=900, seconds=0,
+                usable=True)
+    large = Fit("b", None, rss=1000.0, num_observations=1000, num_intrinsics=12, num_structure=900, seconds=0,
+                usable=True)
+    t = nested_test(small, large, alpha=OPTIONS.alpha)
     assert large.dof == 2000 - 900 - 12
     s2 = 1000.0 / large.dof
-    assert t["F"] == pytest.approx((100.0 / 10) / s2)
-    assert t["delta_bic"] == pytest.approx(100.0 / s2 - 10 * math.log(2000))
+    assert t.F == pytest.approx((100.0 / 10) / s2)
+    assert t.delta_bic == pytest.approx(100.0 / s2 - 10 * math.log(2000))
     with pytest.raises(ValueError):
-        S.nested_test(large, small)
+        nested_test(large, small, alpha=OPTIONS.alpha)
 
 
 def test_one_camera_stays_shared():
     focals = [1200.0] * 7
     rec = synthetic(focals, noise=0.3)
-    fit, dec = S.select_cameras(rec, OPTIONS, num_threads=1)
+    fit, dec = select_cameras(rec, OPTIONS, num_threads=1)
     out = fit.rec
     assert dec[0].choice is Choice.KEEP_SHARED, dec[0].why
-    assert dec[0].stats["F"] < 3
+    assert dec[0].stats.test.F < 3
     assert out.num_cameras() == 1
     assert np.all(np.abs(focal_errors(out, focals)) < 0.01)
 
@@ -141,13 +149,13 @@ def test_one_camera_stays_shared():
 def test_wrong_merge_is_split():
     focals = [1000.0, 1080.0, 1160.0, 1240.0, 1320.0, 1400.0, 1480.0]
     rec = synthetic(focals, noise=0.3)
-    rec = S.refine(rec, "merged", obs=S.observations(rec), options=OPTIONS, num_threads=1).rec  # after its BA
+    rec = refine(rec, "merged", obs=observations(rec), options=OPTIONS, num_threads=1).rec  # after its BA
     assert np.max(np.abs(focal_errors(rec, focals))) > 0.1
-    fit, dec = S.select_cameras(rec, OPTIONS, num_threads=1)
+    fit, dec = select_cameras(rec, OPTIONS, num_threads=1)
     out = fit.rec
     d = dec[0]
     assert d.choice is Choice.SPLIT, d.why
-    assert d.stats["significant"] and d.stats["bic_prefers_large"] and d.stats["images_changed"] >= 3
+    assert d.stats.test.significant and d.stats.test.bic_prefers_large and d.stats.images_changed >= 3
     assert out.num_cameras() == len(focals)
     assert np.all(np.abs(focal_errors(out, focals)) < 0.01)
     rec_dict = d.to_json()
@@ -160,15 +168,15 @@ def test_principal_point_freed_only_when_off_centre():
     pps = [(W / 2 + rng.uniform(-120, 120), H / 2 + rng.uniform(-90, 90)) for _ in focals]
     pps[0] = (W / 2 + 2.0, H / 2 - 1.0)  # this one is at the centre (2 px)
     rec = synthetic(focals, pps=pps, shared=False, noise=0.3)
-    obs = S.observations(rec)
-    fixed = S.refine(rec, "fixed", obs=obs, options=OPTIONS, num_threads=1)
-    fit, d = S.select_principal_points(fixed, OPTIONS, num_threads=1, obs=obs)
+    obs = observations(rec)
+    fixed = refine(rec, "fixed", obs=obs, options=OPTIONS, num_threads=1)
+    fit, d = select_principal_points(fixed, OPTIONS, num_threads=1, obs=obs)
     out = fit.rec
     assert d.choice is Choice.PP_FREE and d.freed
-    per = {c["camera_id"]: c for c in d.stats["per_camera"]}
+    per = {c.camera_id: c for c in d.stats.per_camera}
     # camera 1 (2 px off) is not material on its own, but determined: freed with the others
-    assert not per[1]["material"] and per[1]["free"], per[1]["why"]
-    assert sum(c["material"] for c in per.values()) >= 3, d.why
+    assert not per[1].material and per[1].free, per[1].why
+    assert sum(c.material for c in per.values()) >= 3, d.why
     for cid, cam in out.cameras.items():
         true = pps[cid - 1]
         assert math.hypot(cam.principal_point_x - true[0], cam.principal_point_y - true[1]) < 5
@@ -187,15 +195,15 @@ def test_few_observations_are_freed_with_the_others():
     for j, p in enumerate(image.points2D):
         if j % 3 and p.has_point3D():  # keep a third of its observations
             rec.delete_observation(6, j)
-    options = S.SelectionOptions(pp_min_observations=400)
-    obs = S.observations(rec)
+    options = SelectionOptions(pp_min_observations=400)
+    obs = observations(rec)
     n6 = int((obs.image_ids == 6).sum())
     assert n6 < options.pp_min_observations < min(int((obs.image_ids == i).sum()) for i in range(1, 6))
-    fixed = S.refine(rec, "fixed", obs=obs, options=options, num_threads=1)
-    fit, d = S.select_principal_points(fixed, options, num_threads=1, obs=obs)
-    per = {c["camera_id"]: c for c in d.stats["per_camera"]}
-    assert not per[6]["material"] and per[6]["free"], per[6]
-    assert f"{n6} observations" in per[6]["why"]
+    fixed = refine(rec, "fixed", obs=obs, options=options, num_threads=1)
+    fit, d = select_principal_points(fixed, options, num_threads=1, obs=obs)
+    per = {c.camera_id: c for c in d.stats.per_camera}
+    assert not per[6].material and per[6].free, per[6]
+    assert f"{n6} observations" in per[6].why
     for cid, cam in fit.rec.cameras.items():
         true = pps[cid - 1]
         assert math.hypot(cam.principal_point_x - true[0], cam.principal_point_y - true[1]) < 10, cid
@@ -210,29 +218,29 @@ def test_trim_takes_out_the_outliers_and_the_principal_points_gain():
     pps = [(W / 2 + rng.uniform(-120, 120), H / 2 + rng.uniform(-90, 90)) for _ in focals]
     bad = set()
     rec = synthetic(focals, pps=pps, shared=False, noise=0.3, seed=5, outliers=0.08, outlier_set=bad)
-    free = S.refine(rec, "free", obs=S.observations(rec), refine_pp=True, options=OPTIONS, num_threads=1,
-                    covariance=False).rec
-    trimmed, st = S.trim_outliers(free, OPTIONS.trim_alpha)
+    free = refine(rec, "free", obs=observations(rec), refine_pp=True, options=OPTIONS, num_threads=1,
+                  covariance=False).rec
+    trimmed, st = trim_outliers(free, OPTIONS.trim_alpha)
     kept = {(int(i), j) for i in trimmed.reg_image_ids()
             for j, p in enumerate(trimmed.images[i].points2D) if p.has_point3D()}
     before = {(int(i), j) for i in free.reg_image_ids() for j, p in enumerate(free.images[i].points2D)
               if p.has_point3D()}
     removed = before - kept
-    assert 0 < st["removed"] <= len(removed)  # a two-view point goes whole
+    assert 0 < st.removed <= len(removed)  # a two-view point goes whole
     assert len(removed & bad) >= 0.8 * len(bad & before), (len(removed & bad), len(bad & before))
     inliers = before - bad
     # (two-view points with an outlier take their inlier along; the rest is the 0.1 % tail)
     assert len(removed & inliers) <= 0.02 * len(inliers), len(removed & inliers)
-    assert 0.25 < st["sigma_px"] < 0.4, st  # the robust sigma sees the 0.3 px noise, not the tail
-    after = S.refine(trimmed, "trimmed", obs=S.observations(trimmed), refine_pp=True, options=OPTIONS,
-                     num_threads=1, covariance=False).rec
+    assert 0.25 < st.sigma_px < 0.4, st  # the robust sigma sees the 0.3 px noise, not the tail
+    after = refine(trimmed, "trimmed", obs=observations(trimmed), refine_pp=True, options=OPTIONS,
+                   num_threads=1, covariance=False).rec
 
     def pp_error(model):
         return np.median([math.hypot(c.principal_point_x - pps[cid - 1][0], c.principal_point_y - pps[cid - 1][1])
                           for cid, c in model.cameras.items()])
 
     assert pp_error(after) < pp_error(free), (pp_error(after), pp_error(free))
-    assert S.trim_outliers(free, 0.0)[1]["removed"] == 0
+    assert trim_outliers(free, 0.0)[1].removed == 0
 
 
 def test_alternation_reaches_a_subset_optimum():
@@ -241,10 +249,10 @@ def test_alternation_reaches_a_subset_optimum():
     focals = [1150.0] * 5
     pps = [(W / 2 + 80, H / 2 - 60), (W / 2 - 90, H / 2 + 40), (W / 2, H / 2), (W / 2, H / 2), (W / 2, H / 2)]
     rec = synthetic(focals, pps=pps, shared=False, noise=0.3)
-    obs = S.observations(rec)
-    fixed = S.refine(rec, "fixed", obs=obs, options=OPTIONS, num_threads=1)
-    sub = S.refine(fixed.rec, "subset", obs=obs, refine_pp={1, 2}, options=OPTIONS, num_threads=1)
-    allf = S.refine(fixed.rec, "all", obs=obs, refine_pp=True, options=OPTIONS, num_threads=1)
+    obs = observations(rec)
+    fixed = refine(rec, "fixed", obs=obs, options=OPTIONS, num_threads=1)
+    sub = refine(fixed.rec, "subset", obs=obs, refine_pp={1, 2}, options=OPTIONS, num_threads=1)
+    allf = refine(fixed.rec, "all", obs=obs, refine_pp=True, options=OPTIONS, num_threads=1)
     assert sub.rss < fixed.rss
     assert sub.rss >= allf.rss - 1e-6
     # the three at the centre are exact, so freeing them gains only noise: about 2 x 3 / 2 chi^2 units
@@ -255,9 +263,9 @@ def test_alternation_reaches_a_subset_optimum():
 
 
 def _pp_decision(rec):
-    obs = S.observations(rec)
-    fixed = S.refine(rec, "fixed", obs=obs, options=OPTIONS, num_threads=1)
-    return S.select_principal_points(fixed, OPTIONS, num_threads=1, obs=obs)
+    obs = observations(rec)
+    fixed = refine(rec, "fixed", obs=obs, options=OPTIONS, num_threads=1)
+    return select_principal_points(fixed, OPTIONS, num_threads=1, obs=obs)
 
 
 def test_principal_point_stays_when_at_centre():
@@ -270,3 +278,60 @@ def test_two_views_keep_the_centre():
     _fit, d = _pp_decision(synthetic([1150.0, 1150.0], pps=[(W / 2 + 100, H / 2), (W / 2 - 80, H / 2 + 50)],
                                      shared=False))
     assert d.choice is Choice.PP_CENTRE and "too few views" in d.why
+
+
+# report.json's model_selection section: these keys, in this order (scripts read them)
+NESTED_KEYS = ["extra_params", "observations", "dof", "sigma_px", "rss_small", "rss_large", "delta_rss", "rms_small_px",
+               "rms_large_px", "F", "p_value", "chi2", "chi2_per_param", "delta_bic", "significant",
+               "bic_prefers_large"]
+DECISION_KEYS = ["what", "subject", "choice", "why", "stats", "seconds"]
+
+
+def test_principal_point_record_keeps_the_report_keys():
+    _fit, d = _pp_decision(synthetic([1150.0] * 4, shared=False, noise=0.3))
+    assert d.what is DecisionKind.PRINCIPAL_POINTS
+    out = d.to_json()
+    assert list(out) == DECISION_KEYS and out["what"] == "principal_points" and out["subject"] == [1, 2, 3, 4]
+    assert list(out["stats"]) == ["all_free_test", "final_test", "per_camera", "seconds_refine"]
+    assert out["stats"]["all_free_test"] is None or list(out["stats"]["all_free_test"]) == NESTED_KEYS
+    cam = out["stats"]["per_camera"][0]
+    assert list(cam) == ["camera_id", "images", "observations", "pp_free", "focal_sigma_rel", "shift_px",
+                         "shift_over_side", "sigma_px", "z", "determined", "material", "free", "blockers", "small",
+                         "why"]
+    assert cam["camera_id"] == 1 and cam["free"] is False and isinstance(cam["pp_free"], list)
+    # too few views: no refinement, and no refinement time in the record
+    _fit, d2 = _pp_decision(synthetic([1150.0, 1150.0], shared=False))
+    assert d2.to_json()["stats"] == {"all_free_test": None, "final_test": None, "per_camera": []}
+
+
+def test_camera_record_keeps_the_report_keys():
+    fit, dec = select_cameras(synthetic([1200.0] * 4, noise=0.3), OPTIONS, num_threads=1)
+    d = dec[0]
+    assert d.what is DecisionKind.CAMERAS
+    out = d.to_json()
+    assert list(out) == DECISION_KEYS and out["what"] == "cameras"
+    assert out["subject"] == {"camera_id": 1, "images": ["0000.png", "0001.png", "0002.png", "0003.png"]}
+    assert list(out["stats"]) == NESTED_KEYS + ["shared_focal", "split_focal_change_median", "split_focal_change_max",
+                                                "images_changed", "per_image", "seconds_refine"]
+    assert out["stats"]["F"] == d.stats.test.F and out["stats"]["images_changed"] == d.stats.images_changed
+    assert list(out["stats"]["per_image"][0]) == ["image_id", "name", "focal", "change", "focal_sigma",
+                                                  "focal_sigma_pp_fixed", "z"]
+
+
+def test_selection_records_keep_the_report_keys():
+    run = MapperRun(ModelSize(5, 100), ModelSize(6, 120), [7], False, 1.5)
+    trim = TrimStats(1000, 12, 0.2, float("nan"), 120, 118)
+    sel = Selection(None, [], [Staged(SelectionStage.CAMERAS_SPLIT, run)],
+                    [Staged(SelectionStage.PRINCIPAL_POINTS_FREED, trim)], seconds=2.0004)
+    assert sel.to_json() == {
+        "decisions": [],
+        "mapper": [{"stage": "cameras split", "before": {"registered": 5, "points": 100},
+                    "after": {"registered": 6, "points": 120}, "newly_registered": [7],
+                    "refine_principal_point": False, "seconds": 1.5}],
+        "outliers_removed": [{"stage": "principal points freed", "observations": 1000, "removed": 12,
+                              "sigma_px": 0.2, "bound_px": None, "points_before": 120, "points_after": 118}],
+        "seconds": 2.0}
+    assert list(sel.to_json()["mapper"][0]) == ["stage", "before", "after", "newly_registered",
+                                                "refine_principal_point", "seconds"]
+    assert list(sel.to_json()["outliers_removed"][0]) == ["stage", "observations", "removed", "sigma_px", "bound_px",
+                                                          "points_before", "points_after"]

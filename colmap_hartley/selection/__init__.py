@@ -1,1 +1,1 @@
-"""selection"""
+"""The model selection after mapping: camera sharing and principal points (`stage.select_model`)."""
