@@ -36,7 +36,8 @@ def _size(rec: pycolmap.Reconstruction) -> ModelSize:
     return ModelSize(rec.num_reg_images(), rec.num_points3D())
 
 
-def _pipeline_options(pipeline_options, *, num_threads: int, seed: int) -> pycolmap.IncrementalPipelineOptions:
+def _pipeline_options(pipeline_options: pycolmap.IncrementalPipelineOptions | None, *, num_threads: int,
+                      seed: int) -> pycolmap.IncrementalPipelineOptions:
     o = pipeline_options or pycolmap.IncrementalPipelineOptions()
     if pipeline_options is None:
         o.num_threads = num_threads
@@ -46,8 +47,9 @@ def _pipeline_options(pipeline_options, *, num_threads: int, seed: int) -> pycol
     return o
 
 
-def _register_remaining(mapper: pycolmap.IncrementalMapper, o: pycolmap.IncrementalPipelineOptions, mopts,
-                        tri) -> list[int]:
+def _register_remaining(mapper: pycolmap.IncrementalMapper, o: pycolmap.IncrementalPipelineOptions,
+                        mopts: pycolmap.IncrementalMapperOptions, tri: pycolmap.IncrementalTriangulatorOptions
+                        ) -> list[int]:
     """Register the images the mapper finds, one at a time as the incremental mapper does; their ids."""
     registered = []
     while True:
@@ -64,7 +66,8 @@ def _register_remaining(mapper: pycolmap.IncrementalMapper, o: pycolmap.Incremen
             return registered
 
 
-def mapper_refinement(rec: pycolmap.Reconstruction, db_path, *, pipeline_options=None, register: bool = True,
+def mapper_refinement(rec: pycolmap.Reconstruction, db_path: str | os.PathLike[str], *,
+                      pipeline_options: pycolmap.IncrementalPipelineOptions | None = None, register: bool = True,
                       refine_principal_point: bool | None = None, num_threads: int, seed: int,
                       image_names: Iterable[str] = ()) -> tuple[pycolmap.Reconstruction, MapperRun]:
     """What COLMAP's mapper does after its last image, on a model whose cameras changed: complete
