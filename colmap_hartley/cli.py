@@ -57,7 +57,7 @@ Exit status: 0 done (--require_focal: 2 when no focal length could be recovered)
 
 
 def _add_common(p: argparse.ArgumentParser, *, demo: bool) -> None:
-    from colmap_hartley.calibrate.focal_fit import ShareMode
+    from colmap_hartley.calibrate.calibration_options import ShareMode
     from colmap_hartley.colmap.features import CameraMode
     from colmap_hartley.colmap.mapping import Mapper
 

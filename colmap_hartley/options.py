@@ -15,8 +15,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from colmap_hartley.calibrate.focal_fit import CalibrationOptions
-from colmap_hartley.calibrate.radial import DistortionOptions
+from colmap_hartley.calibrate.calibration_options import CalibrationOptions
+from colmap_hartley.calibrate.distortion_options import DistortionOptions
 from colmap_hartley.colmap.features import FeatureOptions
 from colmap_hartley.colmap.mapping import MappingOptions
 from colmap_hartley.colmap.matching import MatchingOptions

@@ -34,7 +34,7 @@ import pycolmap
 from tqdm import tqdm
 
 from colmap_hartley import files, initial_pair, scenes
-from colmap_hartley.calibrate import focal_fit, pairs
+from colmap_hartley.calibrate import focal_lengths, pair_focals, pairs
 from colmap_hartley.calibrate import stage as calibrate_stage
 from colmap_hartley.colmap import database, features, mapping, matching
 from colmap_hartley.colmap.conventions import default_focal
@@ -199,13 +199,13 @@ def estimate_pairs(snap: database.Snapshot, options: InitOptions, progress: bool
     return out
 
 
-def image_inputs(images: dict[str, database.ImageRecord]) -> dict[str, focal_fit.ImageInput]:
+def image_inputs(images: dict[str, database.ImageRecord]) -> dict[str, pair_focals.ImageInput]:
     """What calibration needs of each image; images already sharing a database camera stay together."""
     counts: dict[int, int] = {}
     for rec in images.values():
         counts[rec.camera_id] = counts.get(rec.camera_id, 0) + 1
     return {
-        name: focal_fit.ImageInput(
+        name: pair_focals.ImageInput(
             name=name, width=rec.width, height=rec.height, pp=tuple(database.principal_point(rec)),
             camera_key=rec.camera_id if counts[rec.camera_id] > 1 else None,
             prior_focal=database.focal_length(rec) if rec.has_prior_focal_length else None)
@@ -214,7 +214,7 @@ def image_inputs(images: dict[str, database.ImageRecord]) -> dict[str, focal_fit
 
 
 def calibrate(snap: database.Snapshot, observed: list[pairs.PairGeometry],
-              images_in: dict[str, focal_fit.ImageInput], options: InitOptions,
+              images_in: dict[str, pair_focals.ImageInput], options: InitOptions,
               progress: bool, pool: PairMap | None = None) -> calibrate_stage.LensCalibration:
     """Distortion per image (for radial camera models), then the focal lengths (`lens`)."""
     result = calibrate_stage.calibrate(snap, observed, images_in, options.calibration, options.fundamental,
@@ -228,14 +228,14 @@ def calibrate(snap: database.Snapshot, observed: list[pairs.PairGeometry],
     return result
 
 
-def _seed_focal_of(calib: focal_fit.Calibration, images_in: dict) -> Callable[[str], float]:
+def _seed_focal_of(calib: focal_lengths.Calibration, images_in: dict) -> Callable[[str], float]:
     def focal(name: str) -> float:
         f = calib.images[name].focal
         return f if f is not None else default_focal(images_in[name].width, images_in[name].height)
     return focal
 
 
-def choose_seed(geometries: list[pairs.PairGeometry], calib: focal_fit.Calibration, images_in: dict,
+def choose_seed(geometries: list[pairs.PairGeometry], calib: focal_lengths.Calibration, images_in: dict,
                 options: InitOptions) -> initial_pair.SeedChoice:
     choice = initial_pair.choose_seed(
         geometries, focal_of=lambda n: calib.images[n].focal, pp_of=lambda n: images_in[n].pp,
@@ -255,8 +255,8 @@ def write_calibration(db_path: Path, result: calibrate_stage.LensCalibration,
     the images as they are now."""
     calib = result.calibration
     focals = {n: f.focal for n, f in calib.images.items()
-              if f.focal is not None and f.status is not focal_fit.FocalStatus.PRIOR}
-    k1 = {n: v.k1 for n, v in result.lenses.items() if calib.images[n].status is not focal_fit.FocalStatus.PRIOR}
+              if f.focal is not None and f.status is not focal_lengths.FocalStatus.PRIOR}
+    k1 = {n: v.k1 for n, v in result.lenses.items() if calib.images[n].status is not focal_lengths.FocalStatus.PRIOR}
     skipped, images = database.write_calibration(db_path, calib.groups, focals, k1, timeout=options.lock_timeout)
     if skipped:
         logger.info("cameras with a user prior were kept: %s", skipped)
@@ -264,7 +264,7 @@ def write_calibration(db_path: Path, result: calibrate_stage.LensCalibration,
 
 
 def build_seed_model(db_path: Path, snap: database.Snapshot, images: dict[str, database.ImageRecord],
-                     choice: initial_pair.SeedChoice, calib: focal_fit.Calibration, images_in: dict,
+                     choice: initial_pair.SeedChoice, calib: focal_lengths.Calibration, images_in: dict,
                      output: Path, options: InitOptions) -> pycolmap.Reconstruction | None:
     """The two-view model of the seed, bundle-adjusted, written to OUTPUT/init."""
     seed = choice.seed

@@ -15,10 +15,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from colmap_hartley import files
-from colmap_hartley.calibrate.focal_fit import FocalStatus, PairEstimate, PairStatus, SharingDecision
+from colmap_hartley.calibrate.camera_sharing import SharingDecision
+from colmap_hartley.calibrate.distortion_pair import PairDistortion
+from colmap_hartley.calibrate.focal_lengths import FocalStatus
+from colmap_hartley.calibrate.pair_focals import PairEstimate, PairStatus
 from colmap_hartley.calibrate.principal import PrincipalPointPrior
-from colmap_hartley.calibrate.radial import PairDistortion
-from colmap_hartley.calibrate.stage import ImageLens, LensCalibration
+from colmap_hartley.calibrate.stage import ImageLens, LensCalibration, LensSharingDecision
 from colmap_hartley.initial_pair import SeedChoice
 from colmap_hartley.scenes import SceneSplit
 from colmap_hartley.selection.stage import Selection
@@ -115,7 +117,7 @@ class Report:
     images: dict[str, ImageSummary]
     pairs: list[PairSummary]
     camera_sharing: list[SharingDecision]
-    lens_sharing: list[str]
+    lens_sharing: list[LensSharingDecision]
     camera_groups: list[list[str]]
     seed: SeedChoice
     models: dict[str, dict]  # per model: num_reg_images, num_points3D, mean_reprojection_error
@@ -144,7 +146,8 @@ class Report:
             "database": self.database, "backup": self.backup, "output": self.output,
             "images": {n: im.to_json() for n, im in self.images.items()},
             "pairs": [p.to_json() for p in self.pairs],
-            "camera_sharing": [d.text for d in self.camera_sharing], "lens_sharing": self.lens_sharing,
+            "camera_sharing": [d.text for d in self.camera_sharing],
+            "lens_sharing": [d.text for d in self.lens_sharing],
             "camera_groups": self.camera_groups,
             "initial_pair": None if s is None else {
                 "image1": s.name1, "image2": s.name2, "points": len(s.points3D),

@@ -56,7 +56,7 @@ import eval_metrics as M  # noqa: E402
 import pycolmap  # noqa: E402
 
 from colmap_hartley import pipeline  # noqa: E402
-from colmap_hartley.calibrate.focal_fit import FocalStatus  # noqa: E402
+from colmap_hartley.calibrate.focal_lengths import FocalStatus  # noqa: E402
 from colmap_hartley.colmap import database, features, mapping, matching  # noqa: E402
 from colmap_hartley.colmap.conventions import default_focal  # noqa: E402
 from colmap_hartley.options import as_dict, load_options  # noqa: E402

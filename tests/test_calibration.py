@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 
 from colmap_hartley import initial_pair
-from colmap_hartley.calibrate import focal_fit, pairs
-from colmap_hartley.calibrate.focal_fit import CalibrationOptions, FocalStatus, PairEstimate, PairStatus, SharingVerdict
+from colmap_hartley.calibrate import camera_sharing, focal_fit, focal_lengths, pair_focals, pairs
+from colmap_hartley.calibrate.calibration_options import CalibrationOptions
+from colmap_hartley.calibrate.camera_sharing import SharingVerdict
+from colmap_hartley.calibrate.focal_lengths import FocalStatus
+from colmap_hartley.calibrate.pair_focals import PairEstimate, PairStatus
 from colmap_hartley.solver import geometry, synthetic
 from colmap_hartley.solver.fundamental import FitStats
 
@@ -17,7 +20,7 @@ def _estimate(n1, n2, f1, f2, sigma=0.01, rho=0.5, status=PairStatus.OK, pp_jaco
 
 
 def _images(names, size=(1536, 1024)):
-    return {n: focal_fit.ImageInput(name=n, width=size[0], height=size[1], pp=(size[0] / 2, size[1] / 2))
+    return {n: pair_focals.ImageInput(name=n, width=size[0], height=size[1], pp=(size[0] / 2, size[1] / 2))
             for n in names}
 
 
@@ -133,7 +136,7 @@ def test_one_camera_is_shared():
     rng = np.random.default_rng(0)
     names = [f"{i:02d}.jpg" for i in range(8)]
     est = _noisy_pairs({n: 1400.0 for n in names}, 0.005, rng)
-    groups, notes = focal_fit.group_cameras(est, _images(names), CalibrationOptions())
+    groups, notes = camera_sharing.group_cameras(est, _images(names), CalibrationOptions())
     assert sorted(map(len, groups)) == [8] and notes[0].verdict is SharingVerdict.SHARED
 
 
@@ -145,7 +148,7 @@ def test_look_alike_cameras_are_not_merged():
     names = [f"{i:02d}.jpg" for i in range(10)]
     focals = dict(zip(names, np.linspace(1500, 2490, 10)))
     est = _noisy_pairs(focals, 0.10, rng)
-    groups, notes = focal_fit.group_cameras(est, _images(names), CalibrationOptions())
+    groups, notes = camera_sharing.group_cameras(est, _images(names), CalibrationOptions())
     assert all(len(g) == 1 for g in groups), notes[0].text
     assert notes[0].verdict is SharingVerdict.SEPARATE
 
@@ -159,11 +162,11 @@ def test_a_merged_camera_reports_the_spread_its_images_own_sigmas_do_not_explain
     log_f = rng.standard_normal(16)
     focals = dict(zip(names, 1400.0 * np.exp(0.009 * (log_f - log_f.mean()) / log_f.std())))
     est = _noisy_pairs(focals, 0.003, rng)
-    groups, notes = focal_fit.group_cameras(est, _images(names), CalibrationOptions())
+    groups, notes = camera_sharing.group_cameras(est, _images(names), CalibrationOptions())
     assert notes[0].verdict is SharingVerdict.SHARED and sorted(notes[0].members) == names, notes[0].text
     assert notes[0].excess_spread == pytest.approx(0.009, rel=0.3)
-    monkeypatch.setattr(focal_fit, "solve_pairs", lambda *a, **k: est)
-    calib = focal_fit.calibrate([], _images(names), CalibrationOptions(), seed=0)
+    monkeypatch.setattr(focal_lengths, "solve_pairs", lambda *a, **k: est)
+    calib = focal_lengths.focal_lengths_from_pairs([], _images(names), CalibrationOptions(), seed=0)
     for n in names:
         im = calib.images[n]
         assert im.status is FocalStatus.OK and im.sigma >= notes[0].excess_spread
@@ -179,25 +182,25 @@ def test_look_alike_lenses_at_the_spread_bound_are_not_merged(seed):
     names = [f"{i:02d}.jpg" for i in range(11)]
     log_f = rng.standard_normal(11)
     focals = dict(zip(names, 1400.0 * np.exp(0.018 * (log_f - log_f.mean()) / log_f.std())))
-    groups, notes = focal_fit.group_cameras(_noisy_pairs(focals, 0.003, rng), _images(names), CalibrationOptions())
+    groups, notes = camera_sharing.group_cameras(_noisy_pairs(focals, 0.003, rng), _images(names), CalibrationOptions())
     assert all(len(g) == 1 for g in groups) and notes[0].verdict is SharingVerdict.SEPARATE, notes[0].text
 
 
 def test_two_images_share_only_when_tight():
     rng = np.random.default_rng(2)
     est = _noisy_pairs({"a": 1400.0, "b": 1400.0}, 0.005, rng)
-    assert len(focal_fit.group_cameras(est, _images(["a", "b"]), CalibrationOptions())[0]) == 1
+    assert len(camera_sharing.group_cameras(est, _images(["a", "b"]), CalibrationOptions())[0]) == 1
     loose = [_estimate("a", "b", 1400.0, 1410.0, sigma=0.08)]
-    assert len(focal_fit.group_cameras(loose, _images(["a", "b"]), CalibrationOptions())[0]) == 2
+    assert len(camera_sharing.group_cameras(loose, _images(["a", "b"]), CalibrationOptions())[0]) == 2
 
 
 def test_share_never_and_always():
     rng = np.random.default_rng(3)
     names = ["a", "b", "c"]
     est = _noisy_pairs({n: 1400.0 for n in names}, 0.005, rng)
-    assert len(focal_fit.group_cameras(est, _images(names), CalibrationOptions(share="never"))[0]) == 3
+    assert len(camera_sharing.group_cameras(est, _images(names), CalibrationOptions(share="never"))[0]) == 3
     far = _noisy_pairs({"a": 1000.0, "b": 2000.0, "c": 3000.0}, 0.005, rng)
-    assert len(focal_fit.group_cameras(far, _images(names), CalibrationOptions(share="always"))[0]) == 1
+    assert len(camera_sharing.group_cameras(far, _images(names), CalibrationOptions(share="always"))[0]) == 1
 
 
 def test_calibrate_statuses_end_to_end_on_exact_pairs():
@@ -209,16 +212,38 @@ def test_calibrate_statuses_end_to_end_on_exact_pairs():
         for b in cams[i + 1:]:
             both = scene.visible[a.name] & scene.visible[b.name]
             if both.sum() >= 50:
-                pairs.append(focal_fit.PairInput(a.name, b.name, scene.fundamental(a, b), scene.x[a.name][both],
+                pairs.append(pair_focals.PairInput(a.name, b.name, scene.fundamental(a, b), scene.x[a.name][both],
                                                    scene.x[b.name][both]))
-    images = {c.name: focal_fit.ImageInput(name=c.name, width=c.size[0], height=c.size[1], pp=tuple(c.K[:2, 2]))
+    images = {c.name: pair_focals.ImageInput(name=c.name, width=c.size[0], height=c.size[1], pp=tuple(c.K[:2, 2]))
               for c in cams}
-    calib = focal_fit.calibrate(pairs, images, CalibrationOptions(), seed=0)
+    calib = focal_lengths.focal_lengths_from_pairs(pairs, images, CalibrationOptions(), seed=0)
     for c in cams:
         f = calib.images[c.name]
         assert f.focal is not None and np.isfinite(f.sigma) and f.sigma > 0
-        if f.status is focal_fit.FocalStatus.OK:
+        if f.status is FocalStatus.OK:
             assert abs(np.log(f.focal / c.K[0, 0])) < max(2 * f.sigma, 0.01), (c.name, f)
+
+
+def test_pooled_shared_focal_finds_one_cameras_focal_from_all_its_pairs():
+    """Eight photos of one camera (exact F, principal points known): the focal that makes every E(f)
+    have two equal singular values is the camera's."""
+    scene = synthetic.random_multi_view(np.random.default_rng(6), focal_range=(1.2, 1.2), noise_px=0.3, n_points=1500)
+    cams = scene.cameras
+    pairs = []
+    for i, a in enumerate(cams):
+        for b in cams[i + 1:]:
+            both = scene.visible[a.name] & scene.visible[b.name]
+            if both.sum() >= 50:
+                pairs.append(pair_focals.PairInput(a.name, b.name, scene.fundamental(a, b), scene.x[a.name][both],
+                                                   scene.x[b.name][both]))
+    images = {c.name: pair_focals.ImageInput(name=c.name, width=c.size[0], height=c.size[1], pp=tuple(c.K[:2, 2]))
+              for c in cams}
+    res = camera_sharing.pooled_shared_focal(pairs, images, set(images), CalibrationOptions(), seed=0)
+    assert res is not None and res.num_pairs == len(pairs) >= 10
+    assert abs(np.log(res.focal / cams[0].K[0, 0])) < 0.002 and res.sigma == pytest.approx(0.003)
+    # two images' pairs are too few for it
+    assert camera_sharing.pooled_shared_focal(pairs, images, {cams[0].name, cams[1].name}, CalibrationOptions(),
+                                              seed=0) is None
 
 
 # ------------------------------------------------------------------------------------- the seed

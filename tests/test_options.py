@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from colmap_hartley import cli, initial_pair
-from colmap_hartley.calibrate import focal_fit
+from colmap_hartley.calibrate import calibration_options
 from colmap_hartley.colmap import features, mapping, matching
 from colmap_hartley.export import render as export
 from colmap_hartley.options import ConfigError, InitOptions, as_dict, load_options
@@ -105,7 +105,7 @@ def test_bad_flag_is_one_line_and_nothing_written(tmp_path, capsys, database, fl
     (features.FeatureOptions, "first_octave", "auto2"),
     (matching.MatchingOptions, "strategy", "x"),
     (fundamental.FundamentalOptions, "confidence", 2.0),
-    (focal_fit.CalibrationOptions, "share", "sometimes"),
+    (calibration_options.CalibrationOptions, "share", "sometimes"),
     (initial_pair.InitialPairOptions, "min_inliers", 2.5),
     (mapping.MappingOptions, "mapper", "glob"),
     (export.ExportOptions, "width", 0),
@@ -119,7 +119,7 @@ def test_choices_become_enums_and_numbers_their_type():
     o = load_options(None, {"mapping": {"mapper": "global"}, "calibration": {"share": "never", "min_inliers": 20},
                             "fundamental": {"max_error": 2}, "features": {"first_octave": -1}})
     assert o.mapping.mapper is mapping.Mapper.GLOBAL
-    assert o.calibration.share is focal_fit.ShareMode.NEVER
+    assert o.calibration.share is calibration_options.ShareMode.NEVER
     assert isinstance(o.fundamental.max_error, float) and o.fundamental.max_error == 2.0
     assert o.features.first_octave == -1
     assert as_dict(o)["mapping"]["mapper"] == "global"

@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from colmap_hartley.calibrate import focal_fit, principal
-from colmap_hartley.calibrate.focal_fit import FocalStatus
+from colmap_hartley.calibrate import focal_lengths, pair_focals, principal
+from colmap_hartley.calibrate.calibration_options import CalibrationOptions
+from colmap_hartley.calibrate.focal_lengths import FocalStatus
 from colmap_hartley.calibrate.principal import PrincipalPointMode, PrincipalPointSource
 from colmap_hartley.solver import synthetic
 
@@ -50,7 +51,7 @@ def test_collection_rule_and_user_modes():
     assert shared["c"].source.known
 
 
-def _calibrate(scene: synthetic.MultiViewScene, mode=PrincipalPointMode.AUTO) -> focal_fit.Calibration:
+def _calibrate(scene: synthetic.MultiViewScene, mode=PrincipalPointMode.AUTO) -> focal_lengths.Calibration:
     """The pipeline's view: exact F of every pair, principal points assumed at the image centres."""
     cams = scene.cameras
     pairs = []
@@ -58,11 +59,11 @@ def _calibrate(scene: synthetic.MultiViewScene, mode=PrincipalPointMode.AUTO) ->
         for b in cams[i + 1:]:
             both = scene.visible[a.name] & scene.visible[b.name]
             if both.sum() >= 50:
-                pairs.append(focal_fit.PairInput(a.name, b.name, scene.fundamental(a, b), scene.x[a.name][both],
+                pairs.append(pair_focals.PairInput(a.name, b.name, scene.fundamental(a, b), scene.x[a.name][both],
                                                    scene.x[b.name][both]))
-    images = {c.name: focal_fit.ImageInput(name=c.name, width=c.size[0], height=c.size[1],
+    images = {c.name: pair_focals.ImageInput(name=c.name, width=c.size[0], height=c.size[1],
                                              pp=(c.size[0] / 2, c.size[1] / 2)) for c in cams}
-    return focal_fit.calibrate(pairs, images, focal_fit.CalibrationOptions(principal_point=mode), seed=0)
+    return focal_lengths.focal_lengths_from_pairs(pairs, images, CalibrationOptions(principal_point=mode), seed=0)
 
 
 @pytest.mark.parametrize("seed", range(4))

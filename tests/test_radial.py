@@ -8,9 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from colmap_hartley.calibrate import focal_fit, radial
+from colmap_hartley.calibrate import distortion_pair, distortion_pool, lens_residual, radial
 from colmap_hartley.calibrate import stage as calibrate_stage
-from colmap_hartley.calibrate.radial import DistortionStatus
+from colmap_hartley.calibrate.calibration_options import CalibrationOptions
+from colmap_hartley.calibrate.distortion_options import DistortionOptions
+from colmap_hartley.calibrate.distortion_pair import DistortionStatus
+from colmap_hartley.calibrate.focal_lengths import FocalStatus
 from colmap_hartley.solver import fundamental, geometry, hartley, synthetic
 
 # ------------------------------------------------------------------------------------- the model
@@ -44,7 +47,7 @@ def test_kappa_is_colmaps_simple_radial_k1():
 def test_undistort_jacobian_is_inverse_of_distortion_jacobian():
     y = np.random.default_rng(2).uniform(-0.6, 0.6, (20, 2))
     kappa, h = -0.08, 1e-7
-    _, Dinv = radial._undistort_with_jacobian(y, kappa)
+    _, Dinv = radial.undistort_with_jacobian(y, kappa)
     for k in range(2):
         d = np.zeros(2)
         d[k] = h
@@ -56,7 +59,7 @@ def test_sampson_distorted_is_zero_on_exact_data():
     sc = synthetic.random_two_view(np.random.default_rng(11), n_points=100, focal_range=(0.7, 1.5), pp_offset=0.0)
     x1, x2 = synthetic.through_lens(sc.x1, sc.K1, -0.1), synthetic.through_lens(sc.x2, sc.K2, 0.02)
     k1, k2 = radial.k1_to_kappa(-0.1, sc.f1, sc.size1), radial.k1_to_kappa(0.02, sc.f2, sc.size2)
-    assert np.max(np.abs(radial.sampson_distorted(sc.F, x1, x2, sc.size1, sc.size2, k1, k2))) < 1e-6
+    assert np.max(np.abs(lens_residual.sampson_distorted(sc.F, x1, x2, sc.size1, sc.size2, k1, k2))) < 1e-6
 
 
 # ------------------------------------------------------------------------------------ per pair
@@ -75,7 +78,7 @@ def _focal_errors(F, pr: synthetic.LensPair) -> float:
 @pytest.mark.parametrize("seed, k1", [(3, (-0.2, -0.2)), (4, (-0.15, 0.05)), (5, (0.0, 0.0)), (6, (-0.05, -0.12))])
 def test_estimate_pair_recovers_kappa_within_its_sigma(seed, k1):
     pr = synthetic.random_lens_pair(np.random.default_rng(seed), k1=k1, focal_range=(0.9, 1.5))
-    est = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
+    est = distortion_pair.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
     assert est.status is DistortionStatus.OK
     assert np.all(np.abs(est.kappa - _truth(pr)) < 4 * est.sigma + 1e-4), (est.kappa, _truth(pr), est.sigma)
     assert np.all(est.sigma < 0.01) and np.isfinite(est.F).all()
@@ -84,27 +87,27 @@ def test_estimate_pair_recovers_kappa_within_its_sigma(seed, k1):
 def test_focal_after_the_lens_and_not_without_it():
     pr = synthetic.random_lens_pair(np.random.default_rng(7), k1=(-0.2, -0.2), noise_px=0.3, outlier_ratio=0.05,
                                     n_points=600, focal_range=(0.9, 1.5))
-    est = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
+    est = distortion_pair.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
     assert _focal_errors(est.F, pr) < 0.03
     assert not _focal_errors(fundamental.estimate_fundamental(pr.x1, pr.x2).F, pr) < 0.1  # ignoring the lens
 
 
 def test_shared_kappa_option():
     pr = synthetic.random_lens_pair(np.random.default_rng(8), k1=(-0.12, -0.12), focal_range=(0.9, 1.5))
-    est = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2, shared=True)
+    est = distortion_pair.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2, shared=True)
     assert est.usable and est.kappa[0] == est.kappa[1]
     assert np.min(np.abs(est.kappa[0] - _truth(pr))) < 4 * est.sigma[0] + 3e-3
 
 
 def test_bad_input_gives_a_status_not_an_exception():
     pr = synthetic.random_lens_pair(np.random.default_rng(9), k1=(-0.1, -0.1), n_points=40)
-    assert radial.estimate_pair(pr.x1[:20], pr.x2[:20], pr.scene.size1, pr.scene.size2).status \
+    assert distortion_pair.estimate_pair(pr.x1[:20], pr.x2[:20], pr.scene.size1, pr.scene.size2).status \
         is DistortionStatus.TOO_FEW
     x = np.full((100, 2), 10.0)
-    assert not radial.estimate_pair(x, x, (640, 480), (640, 480)).usable
+    assert not distortion_pair.estimate_pair(x, x, (640, 480), (640, 480)).usable
     nanx = pr.x1.copy()
     nanx[:5] = np.nan
-    est = radial.estimate_pair(nanx, pr.x2, pr.scene.size1, pr.scene.size2)
+    est = distortion_pair.estimate_pair(nanx, pr.x2, pr.scene.size1, pr.scene.size2)
     assert np.all(np.isfinite(est.kappa)) or not est.usable
 
 
@@ -114,7 +117,7 @@ def test_few_matches_are_reported_unidentified_rather_than_guessed():
     for _ in range(5):
         pr = synthetic.random_lens_pair(rng, k1=(-0.1, -0.1), noise_px=1.5, outlier_ratio=0.0, n_points=32,
                                         focal_range=(2.0, 4.0))
-        est = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
+        est = distortion_pair.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
         statuses.append(est.status)
         if est.usable:  # when it does claim a value, the value is within its sigma
             assert np.all(np.abs(est.kappa - _truth(pr)) < 4 * est.sigma + 1e-3)
@@ -124,10 +127,24 @@ def test_few_matches_are_reported_unidentified_rather_than_guessed():
 def test_block_bootstrap_only_widens():
     pr = synthetic.random_lens_pair(np.random.default_rng(12), k1=(-0.1, -0.05), outlier_ratio=0.05, n_points=300,
                                     focal_range=(0.9, 1.5))
-    a = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
-    b = radial.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2, radial.DistortionOptions(block_bootstrap=10))
+    a = distortion_pair.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2)
+    b = distortion_pair.estimate_pair(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2,
+                                      DistortionOptions(block_bootstrap=10))
     np.testing.assert_allclose(a.kappa, b.kappa)
     assert np.all(b.sigma >= a.sigma - 1e-12) and np.all(np.isfinite(b.cov))
+
+
+@pytest.mark.parametrize("seed", [13, 16])
+def test_focal_kappa_jacobian_is_a_derivative_not_an_artefact_of_its_step(seed):
+    """d(log f1, log f2) / d(kappa1, kappa2) of a pair's inliers: finite, and the same at half and twice
+    the default step."""
+    pr = synthetic.random_lens_pair(np.random.default_rng(seed), k1=(-0.1, -0.05), outlier_ratio=0.0,
+                                    focal_range=(0.9, 1.5))
+    k = _truth(pr)
+    J = [distortion_pool.focal_kappa_jacobian(pr.x1, pr.x2, pr.scene.size1, pr.scene.size2, k[0], k[1],
+                                              DistortionOptions(jacobian_step=step)) for step in (0.001, 0.004)]
+    assert np.all(np.isfinite(J[0])) and np.abs(J[0]).max() > 0.1
+    assert np.abs(J[0] - J[1]).max() < 0.15 * np.abs(J[0]).max()
 
 
 # ------------------------------------------------------------------------------------- pooling
@@ -135,14 +152,14 @@ def test_block_bootstrap_only_widens():
 
 def _fake(n1, n2, k, cov=None, status=DistortionStatus.OK):
     cov = np.diag([1e-6, 1e-6]) if cov is None else cov
-    return radial.PairDistortion(n1, n2, status, np.asarray(k, float), np.asarray(cov, float), None, 100)
+    return distortion_pair.PairDistortion(n1, n2, status, np.asarray(k, float), np.asarray(cov, float), None, 100)
 
 
 def test_pool_weighted_mean_and_outlier():
     pairs = [_fake("a", "b", [-0.050, -0.030]), _fake("a", "c", [-0.051, 0.010]), _fake("b", "c", [-0.031, 0.011]),
              _fake("a", "d", [0.100, 0.0]),  # a wrong pair: Cauchy-downweighted
              _fake("b", "d", [-0.030, 0.002]), _fake("c", "d", [0.0105, 0.0021])]
-    out = radial.pool_images(pairs, ["a", "b", "c", "d", "e"])
+    out = distortion_pool.pool_images(pairs, ["a", "b", "c", "d", "e"])
     assert out["a"].kappa == pytest.approx(-0.0505, abs=2e-3)
     assert out["b"].kappa == pytest.approx(-0.0303, abs=1e-3)
     assert out["c"].status is DistortionStatus.OK and out["c"].num_pairs == 3
@@ -152,7 +169,7 @@ def test_pool_weighted_mean_and_outlier():
 def test_pool_ignores_unusable_pairs_and_shares_groups():
     pairs = [_fake("a", "b", [-0.05, -0.05]), _fake("a", "c", [0.3, 0.3], status=DistortionStatus.UNIDENTIFIED),
              _fake("b", "c", [-0.049, -0.051])]
-    out = radial.pool_images(pairs, ["a", "b", "c"], group_of={"a": 0, "b": 0, "c": 0})
+    out = distortion_pool.pool_images(pairs, ["a", "b", "c"], group_of={"a": 0, "b": 0, "c": 0})
     assert len({v.kappa for v in out.values()}) == 1
     assert out["a"].kappa == pytest.approx(-0.05, abs=1e-3)
 
@@ -173,8 +190,8 @@ def test_pool_agrees_with_the_dense_formulation(seed):
             cov = np.array([[s1 ** 2, off], [off, s2 ** 2]])
             k = rng.multivariate_normal(truth[[group_of[a], group_of[b]]], cov) + (0.3 if rng.random() < 0.1 else 0)
             pairs.append(_fake(a, b, k, cov))
-    o = radial.DistortionOptions()
-    out = radial.pool(pairs, names, o, group_of=group_of)
+    o = DistortionOptions()
+    out = distortion_pool.pool(pairs, names, o, group_of=group_of)
     A = np.zeros((2 * len(pairs), len(groups)))
     Si = np.zeros((2 * len(pairs), 2 * len(pairs)))
     for k, p in enumerate(pairs):
@@ -208,7 +225,7 @@ def test_pool_agrees_with_the_dense_formulation(seed):
 def test_pool_sigma_covers_scatter():
     """Pairs that disagree beyond their covariances widen the pooled sigma (chi-square per dof)."""
     pairs = [_fake("a", "b", [-0.05 + d, -0.05 - d], np.diag([1e-8, 1e-8])) for d in (0.004, -0.004, 0.002, -0.002)]
-    assert radial.pool_images(pairs, ["a", "b"])["a"].sigma > 1e-3
+    assert distortion_pool.pool_images(pairs, ["a", "b"])["a"].sigma > 1e-3
 
 
 # --------------------------------------------------------------------------------- the lens stage
@@ -259,20 +276,29 @@ def test_lens_stage_recovers_focal_and_k1_where_the_pinhole_model_does_not():
     snap, truth = _lens_scene(np.random.default_rng(5))
     observed = pairs_stage.estimate_pairs(snap, fundamental.FundamentalOptions(), seed=0)
     images_in = image_inputs(snap.images)
-    result = calibrate_stage.calibrate(snap, observed, images_in, focal_fit.CalibrationOptions(),
-                            fundamental.FundamentalOptions(), radial.DistortionOptions(), seed=0)
+    result = calibrate_stage.calibrate(snap, observed, images_in, CalibrationOptions(),
+                            fundamental.FundamentalOptions(), DistortionOptions(), seed=0)
     errs = [abs(f.focal / truth[n][0] - 1) for n, f in result.calibration.images.items() if f.focal is not None]
     assert len(errs) >= 4 and np.median(errs) < 0.02
     for n, v in result.lenses.items():
         assert v.status is DistortionStatus.OK and abs(v.k1 - truth[n][1]) < 0.02
         assert np.isfinite(v.k1_sigma) and v.k1_sigma > 0
     assert all(np.isfinite(f.sigma) for f in result.calibration.images.values() if f.focal is not None)
-    plain = calibrate_stage.calibrate(snap, observed, images_in, focal_fit.CalibrationOptions(),
-                           fundamental.FundamentalOptions(), radial.DistortionOptions(enabled=False), seed=0)
+    plain = calibrate_stage.calibrate(snap, observed, images_in, CalibrationOptions(),
+                           fundamental.FundamentalOptions(), DistortionOptions(enabled=False), seed=0)
     assert not plain.lenses
     perr = [abs(f.focal / truth[n][0] - 1) for n, f in plain.calibration.images.items() if f.focal is not None]
     assert not perr or np.median(perr) > 5 * np.median(errs)
     # "ok" means within 10 % (without the lens model it is the pinhole answer the user asked for)
     for n, f in result.calibration.images.items():
-        if f.status is focal_fit.FocalStatus.OK:
+        if f.status is FocalStatus.OK:
             assert abs(f.focal / truth[n][0] - 1) < 0.10, (n, f)
+
+
+def test_lens_sharing_decisions_read_as_the_reports_sentences():
+    one = calibrate_stage.LensSharingDecision(calibrate_stage.LensSharingVerdict.ONE_LENS, 4, 0.00123, 3.4567)
+    assert one.text == ("4 images of one camera: one lens (kappa spread 0.0012, chi-square increase per merged "
+                        "image 3.5)")
+    apart = calibrate_stage.LensSharingDecision(calibrate_stage.LensSharingVerdict.SEPARATE, 2, 0.02, 41.0)
+    assert apart.text == ("2 images of one camera by their focal lengths, but their lenses differ (kappa spread "
+                          "0.0200, chi-square increase per merged image 41): one kappa per image")

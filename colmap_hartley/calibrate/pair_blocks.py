@@ -1,10 +1,10 @@
 """Normal equations of least squares over pairs: each observation measures two unknowns (numpy only).
 
-The pooling of the focal lengths (`calibration.fit_focals`) and of the lens parameters
-(`radial.pool`) are both generalised least squares in which pair p measures the 2-vector
+The pooling of the focal lengths (`focal_fit.fit_focals`) and of the lens parameters
+(`distortion_pool.pool`) are both generalised least squares in which pair p measures the 2-vector
 (theta[a_p], theta[b_p]) with a 2 x 2 information matrix. Summed block by block, their normal
 equations cost time linear in the pairs; a dense design matrix [P, 2, G] made them cubic in the
-images (160 s per call at 400 images).
+images (docs/scaling.md).
 """
 
 from __future__ import annotations
