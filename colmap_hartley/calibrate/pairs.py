@@ -68,14 +68,24 @@ def verified_matches(snapshot: Snapshot, pm, kappa: dict[str, float] | None = No
     return x1, x2
 
 
-def _fit(task: tuple) -> tuple | None:
-    """A pool task: (x1, x2, options, seed) -> (F, inlier mask, fit stats, homography ratio), or None."""
+@dataclass(frozen=True)
+class _Fit:
+    """A pair's robust F, its inlier mask over the matches, the fit's statistics and homography ratio."""
+
+    F: np.ndarray
+    inliers: np.ndarray
+    stats: fundamental.FitStats
+    homography_ratio: float
+
+
+def _fit(task: tuple) -> _Fit | None:
+    """A pool task: (x1, x2, options, seed) -> the pair's `_Fit`, or None."""
     x1, x2, options, seed = task
     est = fundamental.estimate_fundamental(x1, x2, options, seed=seed)
     if not est.ok:
         return None
     m = est.inlier_mask
-    return est.F, m, est.stats, fundamental.homography_ratio(x1[m], x2[m], options.max_error)
+    return _Fit(est.F, m, est.stats, fundamental.homography_ratio(x1[m], x2[m], options.max_error))
 
 
 def estimate_pairs(snapshot: Snapshot, options: fundamental.FundamentalOptions, *, seed: int,
@@ -103,8 +113,8 @@ def estimate_pairs(snapshot: Snapshot, options: fundamental.FundamentalOptions, 
             logger.debug("pair %s / %s: no fundamental matrix", pm.name1, pm.name2)
             kept[(pm.name1, pm.name2)] = None
             continue
-        F, m, stats, ratio = fit
-        kept[(pm.name1, pm.name2)] = PairGeometry(pm.name1, pm.name2, F, x1[m], x2[m], pm.matches[m, 0],
-                                                  pm.matches[m, 1], stats, ratio)
+        m = fit.inliers
+        kept[(pm.name1, pm.name2)] = PairGeometry(pm.name1, pm.name2, fit.F, x1[m], x2[m], pm.matches[m, 0],
+                                                  pm.matches[m, 1], fit.stats, fit.homography_ratio)
     out = (kept[(pm.name1, pm.name2)] for pm in pms)
     return [g for g in out if g is not None]
