@@ -22,8 +22,11 @@ pycolmap is reached only through `database`, `features`, `matching` and `mapping
 from __future__ import annotations
 
 import logging
+import os
 import re
 import shutil
+import signal
+import sys
 import time
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -48,6 +51,8 @@ from colmap_hartley.selection.cameras import reassign_cameras
 logger = logging.getLogger(__name__)
 
 MARKER_NAME = ".colmap-hartley"
+# For the interrupt tests: a run stops at the start of this stage and waits there for a signal.
+PAUSE_AT_ENV = "COLMAP_HARTLEY_TEST_PAUSE_AT"
 
 
 class InitError(RuntimeError):
@@ -66,6 +71,8 @@ class Timings:
     def stage(self, name: str):
         t0, c0 = time.perf_counter(), time.process_time()
         logger.info("stage %s", name)
+        if os.environ.get(PAUSE_AT_ENV) == name:
+            _pause(name)
         try:
             yield
         finally:  # a stage run once per scene adds up
@@ -80,6 +87,13 @@ class Timings:
     def set_on(self, report: Report | CollectionReport) -> None:
         report.timings_s = {**self.stages, "total": round(time.perf_counter() - self.start[0], 3)}
         report.cpu_s = {**self.cpu, "total": round(time.process_time() - self.start[1], 3)}
+
+
+def _pause(stage: str) -> None:
+    """Wait for a signal at the start of `stage` (its handler raises KeyboardInterrupt, or it kills)."""
+    print(f"colmap-hartley: paused at stage {stage}", file=sys.stderr, flush=True)
+    while True:
+        signal.pause()
 
 
 @contextmanager

@@ -47,6 +47,7 @@ def test_files_and_truth(scene: demo.DemoScene) -> None:
     np.testing.assert_allclose(focals, np.linspace(0.8, 2.0, 3) * 640)
 
 
+@pytest.mark.slow
 def test_deterministic_for_a_seed(scene: demo.DemoScene, tmp_path) -> None:
     again = demo.make_demo_scene(tmp_path / "a", seed=0, num_images=3)
     other = demo.make_demo_scene(tmp_path / "b", seed=1, num_images=3)
@@ -91,6 +92,7 @@ def test_not_degenerate_and_degenerate_variant(scene: demo.DemoScene) -> None:
         assert demo.principal_point_epipolar_distance(a, b) < 1e-6
 
 
+@pytest.mark.slow
 def test_sift_matches_agree_with_truth(scene: demo.DemoScene, tmp_path) -> None:
     pycolmap = pytest.importorskip("pycolmap")
     db_path = tmp_path / "database.db"

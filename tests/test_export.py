@@ -114,6 +114,7 @@ def test_render_png_failure_is_a_warning(synthetic_model, tmp_path, caplog, monk
     assert "no PNG written" in caplog.text
 
 
+@pytest.mark.slow
 def test_render_worker_draws_what_a_one_shot_child_draws(synthetic_model, tmp_path, caplog) -> None:
     """The worker started early gives the same picture (and caption) as a fresh child, renders
     several pictures with one renderer, and a dead worker leaves the job to the one-shot children."""

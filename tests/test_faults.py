@@ -20,7 +20,6 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from pathlib import Path
 
@@ -32,6 +31,8 @@ from conftest import REPO
 from colmap_hartley import files
 from colmap_hartley.colmap import database, mapping, matching
 from colmap_hartley.options import load_options
+
+pytestmark = pytest.mark.slow  # child processes on the demo scene: minutes in all
 
 # The demo's six views under names as cameras, phones and people give them, in the same name order
 # as view_00 ... view_05 (so that COLMAP gives them the same ids and the runs can be compared exactly).
@@ -590,25 +591,28 @@ def test_matching_reports_progress_from_one_colmap_call(unmatched):
 
 
 def test_ctrl_c_stops_matching_and_the_database_stays_sound(unmatched):
+    """The child is interrupted while COLMAP matches: its first progress report waits for the signal."""
     child = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
-        import sys
+        import sys, time
         from colmap_hartley.colmap import matching
         from colmap_hartley.options import load_options
-        print("start", flush=True)
+
+        def wait_for_the_signal(n, total):
+            print("progress", flush=True)
+            time.sleep(120)
+
         try:
             matching.match({str(unmatched)!r}, load_options().matching, num_threads=1, seed=0,
-                           on_progress=lambda n, t: None)
+                           on_progress=wait_for_the_signal, lock_timeout=30.0)
             print("finished")
         except KeyboardInterrupt:
             print("interrupted")
             sys.exit(130)
         """)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
-    assert child.stdout.readline().strip() == "start"
-    threading.Event().wait(0.8)
+    assert child.stdout.readline().strip() == "progress"
     t0 = time.monotonic()
     child.send_signal(signal.SIGINT)
     out, err = child.communicate(timeout=60)
-    assert child.returncode in (0, 130), err[-2000:]
-    if child.returncode == 130:  # (it may have finished first)
-        assert out.strip() == "interrupted" and time.monotonic() - t0 < 10, err[-2000:]
+    assert child.returncode == 130 and out.strip() == "interrupted", err[-2000:]
+    assert time.monotonic() - t0 < 10
     assert database.check_integrity(unmatched) == []

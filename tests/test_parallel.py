@@ -93,6 +93,7 @@ def test_small_maps_run_on_threads_here_with_the_serial_results():
     assert cv2.getNumThreads() == before
 
 
+@pytest.mark.slow
 def test_a_failing_task_raises_and_a_dead_worker_leaves_its_work_here():
     with PairMap(2, min_tasks=2) as pool:
         with pytest.raises(RuntimeError, match="seven"):

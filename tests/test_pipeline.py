@@ -93,6 +93,7 @@ def test_two_images_give_a_model(demo_scene, tmp_path):
     assert angle < 1.0
 
 
+@pytest.mark.slow
 def test_rerun_on_the_same_database_is_idempotent(demo_scene, tmp_path):
     db, out = tmp_path / "db.db", tmp_path / "out"
     first = pipeline.init(db, image_path=demo_scene.image_dir, output=out, options=fast_options(),
@@ -109,6 +110,7 @@ def test_rerun_on_the_same_database_is_idempotent(demo_scene, tmp_path):
     assert first["registered_images"] == second["registered_images"]
 
 
+@pytest.mark.slow
 def test_cli_demo_runs_and_prints_a_summary(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert cli.main(["init", "--demo", "--quiet", "--no_render"]) == 0
@@ -184,6 +186,7 @@ def test_sift_settings_follow_each_image():
     assert features.feature_settings(fo, num_images=2, max_side=small) == (0, fo.max_num_features)
 
 
+@pytest.mark.slow
 def test_folder_of_two_sizes_extracts_each_as_it_needs(tmp_path, demo_scene):
     """Half the images enlarged past `upsample_max_side`: those extracted at octave 0, the rest at -1."""
     import cv2
@@ -202,6 +205,7 @@ def test_folder_of_two_sizes_extracts_each_as_it_needs(tmp_path, demo_scene):
     assert result.extracted == names
 
 
+@pytest.mark.slow
 def test_calibrate_writes_focal_lengths_and_stops(demo_scene, tmp_path, capsys):
     """`calibrate`: focal lengths into the database and the report, no model (another mapper continues)."""
     db, out = tmp_path / "db.db", tmp_path / "out"

@@ -7,7 +7,6 @@ import signal
 import sqlite3
 import subprocess
 import sys
-import time
 
 import cv2
 import numpy as np
@@ -114,6 +113,7 @@ def case_nothing_readable(tmp_path, scene):
                                   case_no_images,
                                   case_one_image, case_no_keypoints, case_no_verified_pairs,
                                   case_nothing_readable])
+@pytest.mark.slow
 def test_bad_input_gets_one_line_and_exit_1(demo_scene, tmp_path, capsys, case):
     args, message = case(tmp_path, demo_scene)
     code = run_cli(*args, "--output", tmp_path / "out")
@@ -131,6 +131,7 @@ def test_verbose_shows_the_traceback(tmp_path):
         cli.main(["init", "--db", str(db), "--verbose"])
 
 
+@pytest.mark.slow
 def test_corrupt_images_are_skipped_with_a_warning(demo_scene, tmp_path, caplog):
     images = copy_images(demo_scene, tmp_path / "images")
     (images / "garbage.jpg").write_bytes(os.urandom(5000))
@@ -145,6 +146,7 @@ def test_corrupt_images_are_skipped_with_a_warning(demo_scene, tmp_path, caplog)
 # --------------------------------------------------------------------------------- the database
 
 
+@pytest.mark.slow
 def test_backup_before_writing_and_only_cameras_change(demo_scene, tmp_path):
     db = tmp_path / "db.db"
     pipeline.init(db, image_path=demo_scene.image_dir, output=tmp_path / "a", options=fast_options(),
@@ -159,6 +161,7 @@ def test_backup_before_writing_and_only_cameras_change(demo_scene, tmp_path):
     assert table_digest(db, "cameras") == cams_before  # a rerun writes the same values
 
 
+@pytest.mark.slow
 def test_user_prior_focal_is_respected(demo_scene, tmp_path):
     db = tmp_path / "db.db"
     pipeline.init(db, image_path=demo_scene.image_dir, output=tmp_path / "a", options=fast_options(),
@@ -174,24 +177,30 @@ def test_user_prior_focal_is_respected(demo_scene, tmp_path):
     assert database.focal_length(database.read_images(db)["view_02.png"]) == 700.0
 
 
-@pytest.mark.parametrize("sig, delay", [(signal.SIGINT, 1.5), (signal.SIGTERM, 3.0), (signal.SIGINT, 6.0),
-                                        (signal.SIGKILL, 4.0)])
-def test_interrupt_leaves_the_database_sound(demo_scene, tmp_path, sig, delay):
+@pytest.mark.slow
+@pytest.mark.parametrize("sig, stage", [(signal.SIGINT, "extract"), (signal.SIGTERM, "match"),
+                                        (signal.SIGINT, "calibrate"), (signal.SIGKILL, "write"),
+                                        (signal.SIGINT, "map")])
+def test_interrupt_leaves_the_database_sound(demo_scene, tmp_path, sig, stage):
+    """The run is stopped where a stage starts (pipeline's test hook), never after a guessed delay."""
     db, images = tmp_path / "db.db", copy_images(demo_scene, tmp_path / "images")
     cmd = [sys.executable, "-m", "colmap_hartley.cli", "init", "--db", str(db), "--image_path", str(images),
            "--output", str(tmp_path / "out"), "--quiet", "--no_render"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    time.sleep(delay)
-    proc.send_signal(sig)
+    proc = subprocess.Popen(cmd, env={**env, pipeline.PAUSE_AT_ENV: stage}, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
     try:
+        for line in proc.stderr:
+            if line.startswith(f"colmap-hartley: paused at stage {stage}"):
+                break
+        else:
+            raise AssertionError(f"the run never reached stage {stage} (exit {proc.wait()})")
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=120)
-    except subprocess.TimeoutExpired:
+    except BaseException:
         proc.kill()
         raise
-    if proc.returncode != 0:  # it may have finished first
-        expected = -signal.SIGKILL if sig == signal.SIGKILL else 130
-        assert proc.returncode == expected, err.decode()[-2000:]
+    assert proc.returncode == (-signal.SIGKILL if sig == signal.SIGKILL else 130), err[-2000:]
     if db.exists():
         assert integrity(db) == "ok"
     # The run can be resumed to completion.
@@ -216,6 +225,7 @@ def test_degenerate_geometry_completes_and_claims_no_focal(tmp_path, kind, tilt)
     assert integrity(db) == "ok"
 
 
+@pytest.mark.slow
 def test_cli_no_focal_is_a_warning_or_with_require_focal_exit_2(tmp_path, capsys):
     db, _ = make_scene(tmp_path, kind="planar", noise_px=0.5, num_images=6)
     code = run_cli("--db", db, "--output", tmp_path / "out", "--no_render")

@@ -86,6 +86,7 @@ def _opts(**kw) -> retrieval.RetrievalOptions:
     return retrieval.RetrievalOptions(num_words=256, num_neighbors=3, **kw)
 
 
+@pytest.mark.slow
 def test_vocabulary_is_written_next_to_the_database_and_reused(two_rooms, tmp_path):
     src, _, _ = two_rooms
     db = tmp_path / "copy of db.db"
@@ -145,6 +146,7 @@ def test_matching_by_retrieval_pairs_within_rooms(two_rooms, tmp_path):
     assert again.vocabulary.reused and database.read_pair_graph(db) == graph
 
 
+@pytest.mark.slow
 def test_a_folder_of_two_places_gives_a_model_each(two_rooms, tmp_path):
     """The multi-scene path of `init`: one model per room in OUTPUT/scene<i>, the collection's
     report says which photos went where; nothing registered across rooms."""
