@@ -15,6 +15,7 @@ import numpy as np
 
 from colmap_hartley.solver import geometry, hartley
 from colmap_hartley.solver.fundamental import homography_ratio
+from colmap_hartley.solver.pose import pose_from_fundamental
 from colmap_hartley.statuses import describe
 from colmap_hartley.validation import check_fields
 
@@ -97,7 +98,7 @@ def evaluate_pair(name1: str, name2: str, F: np.ndarray, x1: np.ndarray, x2: np.
 
     `h_ratio`: the pair's homography ratio when already known (else computed here)."""
     n = len(x1)
-    pose = hartley.pose_from_fundamental(F, K1, K2, x1, x2)
+    pose = pose_from_fundamental(F, K1, K2, x1, x2)
     if not pose.ok:
         return SeedCandidate(name1, name2, n, None, None, None, None, 0.0, 1.0, 0.0, Verdict.NO_POSE)
     X = pose.points3D

@@ -35,7 +35,8 @@ import numpy as np  # noqa: E402
 
 from colmap_hartley.solver.bougnoux import bougnoux_batch  # noqa: E402
 from colmap_hartley.solver.fundamental import FundamentalOptions, estimate_fundamental  # noqa: E402
-from colmap_hartley.solver.hartley import focal_lengths, focal_lengths_batch, fundamental_8point  # noqa: E402
+from colmap_hartley.solver.hartley import focal_lengths, focal_lengths_batch  # noqa: E402
+from colmap_hartley.solver.pose import fundamental_8point  # noqa: E402
 from colmap_hartley.solver.synthetic import random_two_view  # noqa: E402
 
 NOISE_LEVELS = (0.0, 0.1, 0.5, 1.0, 2.0)

@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from colmap_hartley.solver.hartley import uncalibrated_relative_pose
+from colmap_hartley.solver.pose import uncalibrated_relative_pose
 from colmap_hartley.solver.synthetic import paper_scene
 
 F_TRUE = 1003.0

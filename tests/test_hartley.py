@@ -8,6 +8,7 @@ from hypothesis.extra.numpy import arrays
 
 from colmap_hartley.solver import hartley, synthetic
 from colmap_hartley.solver.bougnoux import bougnoux_batch
+from colmap_hartley.solver.pose import calibrated_relative_pose, fundamental_8point, uncalibrated_relative_pose
 
 EXACT = 1e-9  # relative tolerance on noise-free data
 SEEDS = range(40)
@@ -44,7 +45,7 @@ def test_covers_the_focal_and_image_range():
 @pytest.mark.parametrize("seed", range(20))
 def test_uncalibrated_relative_pose_exact(seed):
     sc = synthetic.random_two_view(np.random.default_rng(1000 + seed), n_points=60)
-    pose = hartley.uncalibrated_relative_pose(sc.x1, sc.x2, sc.pp1, sc.pp2)
+    pose = uncalibrated_relative_pose(sc.x1, sc.x2, sc.pp1, sc.pp2)
     assert pose.ok, pose.status
     assert rel(pose.f1, sc.f1) < EXACT and rel(pose.f2, sc.f2) < EXACT
     assert np.abs(pose.R - sc.R).max() < EXACT
@@ -59,7 +60,7 @@ def test_agrees_with_bougnoux_on_exact_and_noisy_F():
     agree on any rank-2 F, noisy or not, wherever both are defined."""
     Fs, pp1s, pp2s = [], [], []
     for _seed, sc in scenes("general", range(300), n_points=40, noise_px=1.0):
-        Fs += [sc.F, hartley.fundamental_8point(sc.x1, sc.x2)]
+        Fs += [sc.F, fundamental_8point(sc.x1, sc.x2)]
         pp1s += [sc.pp1] * 2
         pp2s += [sc.pp2] * 2
     F, pp1, pp2 = np.array(Fs), np.array(pp1s), np.array(pp2s)
@@ -81,7 +82,7 @@ def test_degenerate_configurations_never_ok(kind):
         assert res.status == "degenerate: optical axes coplanar"
         assert np.isnan(res.f1) and np.isnan(res.f2)
         assert np.isfinite(res.conditioning) and res.conditioning < 1e-9
-        pose = hartley.uncalibrated_relative_pose(sc.x1, sc.x2, sc.pp1, sc.pp2)
+        pose = uncalibrated_relative_pose(sc.x1, sc.x2, sc.pp1, sc.pp2)
         assert not pose.ok and pose.R is None
 
 
@@ -138,7 +139,7 @@ def test_refinement_pass_changes_nothing_on_exact_data_but_round_off():
 
 def test_paper_experiment_noise_free():
     sc = synthetic.paper_scene(np.random.default_rng(0))
-    pose = hartley.uncalibrated_relative_pose(sc.x1, sc.x2, sc.pp1, sc.pp2)
+    pose = uncalibrated_relative_pose(sc.x1, sc.x2, sc.pp1, sc.pp2)
     assert pose.ok
     assert rel(pose.f1, 1003.0) < EXACT and rel(pose.f2, 1003.0) < EXACT
     err = np.linalg.norm(pose.points3D - sc.points3D, axis=1) / np.linalg.norm(sc.points3D, axis=1)
@@ -147,7 +148,7 @@ def test_paper_experiment_noise_free():
 
 def test_calibrated_relative_pose_section_2_3():
     sc = synthetic.random_two_view(np.random.default_rng(21), n_points=50)
-    pose = hartley.calibrated_relative_pose(sc.x1, sc.x2, sc.K1, sc.K2)
+    pose = calibrated_relative_pose(sc.x1, sc.x2, sc.K1, sc.K2)
     assert pose.ok
     assert np.abs(pose.R - sc.R).max() < EXACT and np.abs(pose.t - sc.t).max() < EXACT
     assert np.abs(pose.points3D - sc.points3D).max() < 1e-8 * np.abs(sc.points3D).max()
@@ -156,7 +157,7 @@ def test_calibrated_relative_pose_section_2_3():
 def test_noisy_matches_give_close_focal_lengths():
     errs = []
     for _seed, sc in scenes("general", range(100), n_points=200, noise_px=0.5, focal_range=(0.6, 2.0)):
-        pose = hartley.uncalibrated_relative_pose(sc.x1, sc.x2, sc.pp1, sc.pp2)
+        pose = uncalibrated_relative_pose(sc.x1, sc.x2, sc.pp1, sc.pp2)
         if pose.ok and pose.conditioning > 0.1:
             errs.append(max(rel(pose.f1, sc.f1), rel(pose.f2, sc.f2)))
     assert len(errs) > 30
@@ -196,7 +197,7 @@ def test_wrong_shapes_raise_value_error():
 
 
 def test_too_few_matches_give_a_status():
-    pose = hartley.uncalibrated_relative_pose(np.zeros((5, 2)), np.zeros((5, 2)), [0, 0], [0, 0])
+    pose = uncalibrated_relative_pose(np.zeros((5, 2)), np.zeros((5, 2)), [0, 0], [0, 0])
     assert pose.status == "invalid input" and pose.R is None
 
 

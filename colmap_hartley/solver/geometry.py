@@ -113,8 +113,8 @@ def eight_point(x1: np.ndarray, x2: np.ndarray, weights: np.ndarray | None = Non
     T1, T2 = normalising_transform(x1), normalising_transform(x2)
     A = epipolar_rows(x1 @ T1[:2, :2].T + T1[:2, 2], x2 @ T2[:2, :2].T + T2[:2, 2])
     if weights is not None and np.ndim(weights) == 2:
-        # Weighted normal equations [B, 9, 9], as one matrix product over the rows' outer products
-        # (BLAS; the equivalent three-operand einsum was 16 ms a pair, most of the bootstrap).
+        # Weighted normal equations [B, 9, 9] as one BLAS product: an einsum was most of the bootstrap
+        # (docs/measurements.md, "The focal solver").
         M = (weights @ (A[:, :, None] * A[:, None, :]).reshape(len(A), 81)).reshape(-1, 9, 9)
         Fn = rank2(np.linalg.eigh(M)[1][:, :, 0].reshape(-1, 3, 3))
         return unit(np.einsum("ji,bjk,kl->bil", T2, Fn, T1))  # T2^T Fn T1

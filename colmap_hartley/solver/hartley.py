@@ -1,4 +1,4 @@
-"""Focal lengths and relative pose of two uncalibrated cameras: Hartley, ECCV 1992.
+"""The focal lengths of two uncalibrated cameras from their fundamental matrix: Hartley, ECCV 1992.
 
 R. I. Hartley, "Estimation of Relative Camera Positions for Uncalibrated Cameras" (the paper is in
 shared/paper/hartley-1992.md). Equation numbers below are the paper's. Pure numpy, no pycolmap.
@@ -11,7 +11,8 @@ Conventions
 * The principal points are known (the image centres by default in the pipeline); only the two
   focal lengths ("magnifications") are unknown, as in the paper: K = diag(f, f, 1) after shifting
   the origin to the principal point, i.e. Hartley's K = diag(1, 1, k) with k = 1 / f.
-* Poses are COLMAP's `cam2_from_cam1`: X2 = R X1 + t with |t| = 1; 3D points are in camera 1's frame.
+* The relative pose and the points (section 2.3, steps 1 and 8-10) are in `colmap_hartley.solver.pose`;
+  the entrywise arithmetic and the rank-2 SVD of step 2 in `colmap_hartley.solver.entrywise`.
 
 Status and conditioning
 -----------------------
@@ -35,7 +36,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from colmap_hartley.solver import geometry
+from colmap_hartley.solver.entrywise import ArrayOps, FloatOps, frobenius2, svd_rank2
 
 
 class Status(StrEnum):
@@ -71,9 +72,6 @@ DEFAULT_MIN_CONDITIONING = 1e-7
 #: sigma3 / sigma2 of the normalised F above which it is not a fundamental matrix (status invalid).
 RANK_TOLERANCE = 1e-6
 
-# Eq. (9). E permutes and negates columns: V = W E is [-w2, w1, w3].
-_E = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-
 _CHUNK = 4096  # batch items processed at once: the temporaries stay in cache (L2)
 
 
@@ -91,193 +89,8 @@ class FocalResult:
         return self.status is Status.OK
 
 
-@dataclass(frozen=True)
-class RelativePose:
-    """Focal lengths, `cam2_from_cam1` = (R, t) with |t| = 1, and the triangulated points.
-
-    When `status` is not "ok", the fields that could not be computed are None (focal lengths NaN).
-    """
-
-    f1: float
-    f2: float
-    R: np.ndarray | None  # [3, 3]
-    t: np.ndarray | None  # [3]
-    points3D: np.ndarray | None  # [N, 3] in camera 1's frame
-    status: Status
-    conditioning: float
-    F: np.ndarray | None  # [3, 3] the fundamental matrix used, unit Frobenius norm
-    in_front: np.ndarray | None = None  # [N] bool: the point has positive depth in both cameras
-
-    @property
-    def ok(self) -> bool:
-        return self.status is Status.OK
-
-
-
 # ---------------------------------------------------------------------------------------------
-# The solver is written once, entry by entry, for the batch and for single calls. A matrix is a
-# tuple of its entries, row-major, and every entry is either a numpy array over the batch (the
-# batch axis, contiguous) or a Python float (a single call). Only + - * /, sqrt, abs, copysign,
-# comparisons and selections appear, which are correctly rounded or exact both in numpy and in
-# Python: a batch gives exactly the numbers of single calls. No stacking, gathering or reduction
-# (their order of summation could depend on the batch size), and the per-item cost of a single
-# call is that of Python float arithmetic instead of numpy's per-call overhead.
-
-
-class _ArrayOps:
-    """The primitives on numpy arrays (used under np.errstate(all="ignore"))."""
-
-    where = staticmethod(np.where)
-    sqrt = staticmethod(np.sqrt)
-    div = staticmethod(np.true_divide)
-    copysign = staticmethod(np.copysign)
-    maximum = staticmethod(np.maximum)
-    isfinite = staticmethod(np.isfinite)
-    any = staticmethod(np.any)
-    all = staticmethod(np.all)
-
-
-def _float_div(a: float, b: float) -> float:
-    """a / b with IEEE semantics (numpy's): +-inf or NaN when b == 0."""
-    try:
-        return a / b
-    except ZeroDivisionError:
-        if a != a or a == 0.0:
-            return math.nan
-        return math.copysign(math.inf, a) * math.copysign(1.0, b)
-
-
-class _FloatOps:
-    """The same primitives on Python floats, with numpy's results for NaN, inf and division by 0."""
-
-    @staticmethod
-    def where(c, a, b):
-        return a if c else b
-
-    @staticmethod
-    def sqrt(x: float) -> float:
-        return math.sqrt(x) if x >= 0.0 else math.nan  # NaN stays NaN, -0.0 stays -0.0
-
-    @staticmethod
-    def maximum(a: float, b: float) -> float:
-        return a if (a >= b or a != a) else b  # NaN propagates, as np.maximum
-
-    div = staticmethod(_float_div)
-    copysign = staticmethod(math.copysign)
-    isfinite = staticmethod(math.isfinite)
-    any = staticmethod(bool)
-    all = staticmethod(bool)
-
-
-#: Added to the half-angle norms of the 2 x 2 SVD: zero (by rounding) unless the singular values
-#: are equal to ~1e-135, where it picks a rotation (any is valid) instead of dividing 0 by 0.
-_TINY = 1e-150
-
-
-def _unit3(x, y, z, nsq, ops):
-    """(x, y, z) / sqrt(nsq), nsq its squared norm; left as it is when 0."""
-    n = ops.sqrt(nsq)
-    n = ops.where(n > 0, n, 1.0)
-    return x / n, y / n, z / n
-
-
-def _null_vectors(G, ops):
-    """Unit right and left null vectors w3, u3 of rank-2 3 x 3 matrices (G w3 = 0, u3^T G = 0) from
-    the cross products of the rows, resp. columns (the largest of the three), and the squared
-    Frobenius norm of the cofactor matrix. The column cross products are the row cross products'
-    entries: both come from the 9 cofactors."""
-    maximum, where = ops.maximum, ops.where
-    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
-    x0, x1, x2 = g01 * g12 - g02 * g11, g02 * g10 - g00 * g12, g00 * g11 - g01 * g10  # row0 x row1
-    y0, y1, y2 = g01 * g22 - g02 * g21, g02 * g20 - g00 * g22, g00 * g21 - g01 * g20  # row0 x row2
-    z0, z1, z2 = g11 * g22 - g12 * g21, g12 * g20 - g10 * g22, g10 * g21 - g11 * g20  # row1 x row2
-    # col0 x col1 = (z2, -y2, x2), col0 x col2 = (-z1, y1, -x1), col1 x col2 = (z0, -y0, x0).
-    qx0, qx1, qx2, qy0, qy1, qy2, qz0, qz1, qz2 = (
-        x0 * x0, x1 * x1, x2 * x2, y0 * y0, y1 * y1, y2 * y2, z0 * z0, z1 * z1, z2 * z2)
-    n01, n02, n12 = qx0 + qx1 + qx2, qy0 + qy1 + qy2, qz0 + qz1 + qz2
-    m01, m02, m12 = qz2 + qy2 + qx2, qz1 + qy1 + qx1, qz0 + qy0 + qx0
-    adj2 = n01 + n02 + n12
-    # Right: the largest of the row cross products (its squared norm is the largest norm).
-    big = maximum(n02, n12)
-    first, second = n01 >= big, n02 >= n12
-    w3 = _unit3(where(first, x0, where(second, y0, z0)), where(first, x1, where(second, y1, z1)),
-                where(first, x2, where(second, y2, z2)), maximum(n01, big), ops)
-    # Left: the largest of the column cross products.
-    big = maximum(m02, m12)
-    first, second = m01 >= big, m02 >= m12
-    u3 = _unit3(where(first, z2, where(second, -z1, z0)), where(first, -y2, where(second, y1, -y0)),
-                where(first, x2, where(second, -x1, x0)), maximum(m01, big), ops)
-    return w3, u3, adj2, (z0, z1, z2)
-
-
-def _complement_basis(n, ops):
-    """Unit vectors b1, b2 with [b1, b2, n] a rotation (det +1), n a unit vector: the branchless
-    basis of Duff et al. (JCGT 2017), accurate for every n (|sign + n3| >= 1)."""
-    n0, n1, n2 = n
-    sign = ops.copysign(1.0, n2)
-    a = -1.0 / (sign + n2)
-    b = n0 * n1 * a
-    sn0 = sign * n0
-    return (1.0 + sn0 * n0 * a, sign * b, -sn0), (b, sign + n1 * n1 * a, -n1)
-
-
-def _half_angle(x, y, m, ops):
-    """cos and sin of atan2(y, x) / 2 (in [-pi/2, pi/2]) given m = |(x, y)|, without cancellation:
-    they are proportional to (m + x, y) and, for x < 0, to (|y|, sign(y) (m - x))."""
-    where = ops.where
-    P = (m + abs(x)) + _TINY
-    pos = x >= 0
-    t = ops.sqrt(P * P + y * y)
-    return where(pos, P, abs(y)) / t, where(pos, y, ops.copysign(P, y)) / t
-
-
-def _svd_rank2(G, ops, need_rank: bool):
-    """SVD G = U diag(r, s, 0) W^T of rank-2 3 x 3 matrices with det(U) = det(W) = +1.
-
-    Closed form: the null vectors from cross products, then the 2 x 2 SVD of G restricted to their
-    orthogonal complements. Returns U and V = W E (eq. 9) as 9-tuples (row-major), r, s and
-    sigma3 / sigma2 as estimated from det(G) (None unless need_rank).
-    """
-    sqrt = ops.sqrt
-    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
-    w3, u3, adj2, c12 = _null_vectors(G, ops)
-    (a10, a11, a12), (a20, a21, a22) = _complement_basis(u3, ops)
-    (b10, b11, b12), (b20, b21, b22) = _complement_basis(w3, ops)
-    # G b1, G b2, then the 2 x 2 matrix [[a, b], [c, d]] = [a1, a2]^T G [b1, b2].
-    h0, h1, h2 = g00 * b10 + g01 * b11 + g02 * b12, g10 * b10 + g11 * b11 + g12 * b12, g20 * b10 + g21 * b11 + g22 * b12
-    k0, k1, k2 = g00 * b20 + g01 * b21 + g02 * b22, g10 * b20 + g11 * b21 + g12 * b22, g20 * b20 + g21 * b21 + g22 * b22
-    a, b = a10 * h0 + a11 * h1 + a12 * h2, a10 * k0 + a11 * k1 + a12 * k2
-    c, d = a20 * h0 + a21 * h1 + a22 * h2, a20 * k0 + a21 * k1 + a22 * k2
-    del h0, h1, h2, k0, k1, k2
-    # 2 x 2 SVD [[a, b], [c, d]] = Rot(phi) diag(sx, sy) Rot(theta), from its conformal and
-    # anti-conformal parts (sx >= |sy|): with alpha = atan2(g_, f_) and beta = atan2(h_, e_),
-    # theta = (beta - alpha) / 2 and phi = (beta + alpha) / 2, whose cosines and sines are formed
-    # from those of the half angles (exactly these angles: no trigonometric function needed).
-    e_, f_, g_, h_ = (a + d) * 0.5, (a - d) * 0.5, (c + b) * 0.5, (c - b) * 0.5
-    q, p = sqrt(e_ * e_ + h_ * h_), sqrt(f_ * f_ + g_ * g_)
-    sx, sy = q + p, q - p
-    ca, sa = _half_angle(f_, g_, p, ops)  # alpha / 2
-    cb, sb = _half_angle(e_, h_, q, ops)  # beta / 2
-    cp, sp = cb * ca - sb * sa, sb * ca + cb * sa
-    ct, st = cb * ca + sb * sa, sb * ca - cb * sa
-    flip = ops.where(sy < 0, -1.0, 1.0)  # s = |sy|: the sign moves into U's 2nd column, and into u3
-    fcp, fsp, mst = flip * cp, flip * sp, -st
-    # U = [cp a1 + sp a2, flip (cp a2 - sp a1), flip u3] keeps det +1; W = [ct b1 - st b2,
-    # st b1 + ct b2, w3] (Rot(theta) = W2^T) and V = W E = [-w2, w1, w3].
-    U = (cp * a10 + sp * a20, fcp * a20 - fsp * a10, flip * u3[0],
-         cp * a11 + sp * a21, fcp * a21 - fsp * a11, flip * u3[1],
-         cp * a12 + sp * a22, fcp * a22 - fsp * a12, flip * u3[2])
-    V = (mst * b10 - ct * b20, ct * b10 - st * b20, w3[0],
-         mst * b11 - ct * b21, ct * b11 - st * b21, w3[1],
-         mst * b12 - ct * b22, ct * b12 - st * b22, w3[2])
-    r, s = sx, abs(sy)
-    rank_ratio = None
-    if need_rank:
-        det = g00 * c12[0] + g01 * c12[1] + g02 * c12[2]  # row0 . (row1 x row2)
-        # ||adj G||_F^2 = s1^2 s2^2 + s1^2 s3^2 + s2^2 s3^2 and det = s1 s2 s3: s3/s2 ~ |det| s1 / ||adj||^2.
-        rank_ratio = abs(det) * r / ops.where(adj2 > 0, adj2, math.inf)
-    return U, V, r, s, rank_ratio
-
+# Section 3.3, steps 3-5: the determinant of M1 - x Mx (eqs. 22-24) from 2 x 2 minors.
 
 # Column pairs (j, k) of a 4 x 4 matrix, in this order; the complement of pair n is pair 5 - n,
 # and the signs of the Laplace expansion along two rows are (+, -, +, +, -, +).
@@ -329,7 +142,7 @@ def _magnifications_squared(G, ops, need_rank: bool = True):
     """
     where, div, sqrt = ops.where, ops.div, ops.sqrt
     # Step 2: Q = U D W^T with det(U) = det(W) = +1; r, s the two largest singular values; V = W E.
-    U, V, r, s, rank_ratio = _svd_rank2(G, ops, need_rank)
+    U, V, r, s, rank_ratio = svd_rank2(G, ops, need_rank)
     u00, u01, u02, u10, u11, u12, u20, u21, u22 = U
     v00, v01, v02, v10, v11, v12, v20, v21, v22 = V
     rs, mr, ms = r * s, -r, -s
@@ -397,12 +210,6 @@ def _magnifications_squared(G, ops, need_rank: bool = True):
     return k1sq, k2sq, status, rank_ratio
 
 
-def _frobenius2(G):
-    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
-    return ((g00 * g00 + g01 * g01 + g02 * g02) + (g10 * g10 + g11 * g11 + g12 * g12)
-            + (g20 * g20 + g21 * g21 + g22 * g22))
-
-
 def _normalise(F, px1, py1, px2, py2, scale, ops):
     """G = S T2^T F T1 S / |.| (9-tuple): origin at the principal points, unit `scale`, unit norm.
 
@@ -415,13 +222,13 @@ def _normalise(F, px1, py1, px2, py2, scale, ops):
     f20, f21, f22 = f20 + (px2 * f00 + py2 * f10), f21 + (px2 * f01 + py2 * f11), f22 + (px2 * f02 + py2 * f12)
     s2 = scale * scale
     G = (f00 * s2, f01 * s2, f02 * scale, f10 * s2, f11 * s2, f12 * scale, f20 * scale, f21 * scale, f22)
-    norm = ops.sqrt(_frobenius2(G))
+    norm = ops.sqrt(frobenius2(G))
     norm = ops.where(norm > 0, norm, 1.0)
     return tuple(g / norm for g in G)
 
 
 def _focal_solve(F, px1, py1, px2, py2, scale, min_conditioning, refine, ops):
-    """The solver on one chunk (ops = _ArrayOps, entries [N]) or one item (ops = _FloatOps):
+    """The solver on one chunk (ops = ArrayOps, entries [N]) or one item (ops = FloatOps):
     F a 9-tuple, the principal points' coordinates and scale. Returns (f1, f2, status, conditioning)."""
     where, sqrt, isfinite = ops.where, ops.sqrt, ops.isfinite
     valid = (scale > 0) & isfinite(scale)
@@ -432,7 +239,7 @@ def _focal_solve(F, px1, py1, px2, py2, scale, min_conditioning, refine, ops):
         px1, py1, px2, py2 = (where(valid, v, 0.0) for v in (px1, py1, px2, py2))
         scale = where(valid, scale, 1.0)
     G = _normalise(F, px1, py1, px2, py2, scale, ops)
-    valid = valid & (_frobenius2(G) > 0.5)  # F == 0
+    valid = valid & (frobenius2(G) > 0.5)  # F == 0
     conditioning = abs(G[8])  # |p2^T G p1| of the normalised G: Bougnoux's vanishing factor, in [0, 1]
     k1sq, k2sq, status, rank_ratio = _magnifications_squared(G, ops)
     valid = valid & (rank_ratio <= RANK_TOLERANCE)
@@ -443,7 +250,7 @@ def _focal_solve(F, px1, py1, px2, py2, scale, min_conditioning, refine, ops):
         k1, k2 = sqrt(where(ok, k1sq, 1.0)), sqrt(where(ok, k2sq, 1.0))
         g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
         Gp = (g00, g01, g02 * k1, g10, g11, g12 * k1, g20 * k2, g21 * k2, (g22 * k2) * k1)
-        norm = sqrt(_frobenius2(Gp))
+        norm = sqrt(frobenius2(Gp))
         c1, c2, st2, _ = _magnifications_squared(tuple(ops.div(g, norm) for g in Gp), ops, need_rank=False)
         better = ok & (st2 == STATUS_OK)  # the revision is optional: keep pass 1 if it fails
         k1sq = where(better, k1sq * c1, k1sq)
@@ -491,10 +298,8 @@ def focal_lengths_batch(
             beyond round-off; it makes the algebra well conditioned.
         min_conditioning: conditioning below which a pair is reported degenerate.
         refine: repeat the computation on Q' = K2 Q K1 (end of section 3.2). Off by default: the
-            paper calls it a correction of round-off only, and measured on noise-free F it buys
-            nothing (median / max relative error 1.3e-15 / 4.8e-14 without, 8.9e-16 / 3.6e-14 with,
-            on general pairs; 9.2e-15 / 3.4e-12 and 7.8e-15 / 2.4e-12 at conditioning >= 0.01 near
-            degeneracy; scripts/bench_solver.py) at half the throughput.
+            paper calls it a correction of round-off only, and on noise-free F it buys nothing at
+            half the throughput (docs/measurements.md, "The focal solver").
 
     Returns:
         f1, f2: [N] focal lengths in pixels (NaN where status != 0),
@@ -516,7 +321,7 @@ def focal_lengths_batch(
             Fc = tuple(np.ascontiguousarray(F[sl].reshape(-1, 9).T))
             (px1, py1), (px2, py2) = np.ascontiguousarray(pp1[sl].T), np.ascontiguousarray(pp2[sl].T)
             res = _focal_solve(Fc, px1, py1, px2, py2, np.ascontiguousarray(scale[sl]), min_conditioning,
-                               refine, _ArrayOps)
+                               refine, ArrayOps)
             for o, v in zip(out, res):
                 o[sl] = v
     return out[0], out[1], out[2], out[3]
@@ -536,131 +341,5 @@ def focal_lengths(F, pp1, pp2, *, scale=None, min_conditioning: float = DEFAULT_
     s = float(_default_scale(pp1, pp2)[0]) if scale is None else float(scale)
     (px1, py1), (px2, py2) = pp1[0].tolist(), pp2[0].tolist()
     f1, f2, status, cond = _focal_solve(tuple(F.ravel().tolist()), px1, py1, px2, py2, s, min_conditioning,
-                                        refine, _FloatOps)
+                                        refine, FloatOps)
     return FocalResult(f1, f2, Status.from_code(status), cond)
-
-
-# ---------------------------------------------------------------------------------------------
-# Steps 1 and 8-10: the linear F, the calibrated factorisation (section 2.3), triangulation.
-
-
-def _check_correspondences(x1, x2) -> tuple[np.ndarray, np.ndarray]:
-    x1, x2 = np.asarray(x1, dtype=float), np.asarray(x2, dtype=float)
-    if x1.ndim != 2 or x1.shape[1] != 2 or x1.shape != x2.shape:
-        raise ValueError(f"x1 and x2 must both have shape (N, 2), got {x1.shape} and {x2.shape}")
-    return x1, x2
-
-
-def fundamental_8point(x1, x2) -> np.ndarray:
-    """Step 1: F with x2^T F x1 = 0 by linear least squares on N >= 8 matches (eq. 8), in normalised
-    coordinates (Hartley 1997), rank 2 enforced, unit Frobenius norm. Raises ValueError on fewer
-    than 8 matches or non-finite input."""
-    x1, x2 = _check_correspondences(x1, x2)
-    if len(x1) < 8:
-        raise ValueError(f"the linear fundamental matrix needs at least 8 matches, got {len(x1)}")
-    if not (np.all(np.isfinite(x1)) and np.all(np.isfinite(x2))):
-        raise ValueError("the matches contain NaN or inf")
-    return geometry.eight_point(x1, x2)
-
-
-def _rays(K: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Normalised camera coordinates (z = 1) of pixels x [N, 2]."""
-    return np.column_stack([x, np.ones(len(x))]) @ np.linalg.inv(K).T
-
-
-def triangulate(R: np.ndarray, t: np.ndarray, y1: np.ndarray, y2: np.ndarray) -> np.ndarray:
-    """Linear (DLT) triangulation in camera 1's frame from normalised rays y1, y2 [N, 3]
-    of cameras P1 = (I | 0) and P2 = (R | t)."""
-    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
-    P2 = np.hstack([R, t[:, None]])
-    A = np.stack([
-        y1[:, 0, None] * P1[2] - P1[0], y1[:, 1, None] * P1[2] - P1[1],
-        y2[:, 0, None] * P2[2] - P2[0], y2[:, 1, None] * P2[2] - P2[1],
-    ], axis=1)
-    A /= np.linalg.norm(A, axis=2, keepdims=True)
-    Xh = np.linalg.svd(A)[2][:, -1]
-    return Xh[:, :3] / Xh[:, 3:4]
-
-
-def _depths(R, t, y1, y2):
-    """Depths (l1, l2) with l1 R y1 + t ~ l2 y2 in the least-squares sense: cheap cheirality."""
-    a = y1 @ R.T  # R y1
-    aa, bb, ab = np.sum(a * a, 1), np.sum(y2 * y2, 1), np.sum(a * y2, 1)
-    at, bt = a @ t, y2 @ t
-    det = ab * ab - aa * bb
-    with np.errstate(divide="ignore", invalid="ignore"):
-        l1 = (bb * at - ab * bt) / det
-        l2 = (ab * at - aa * bt) / det
-    return l1, l2
-
-
-def pose_from_essential(E: np.ndarray, y1: np.ndarray, y2: np.ndarray):
-    """Section 2.3 steps 2-3 (and 3.3 steps 9-10): the four (R, t) of E = U D V^T, and the one that
-    puts the most points in front of both cameras. Returns (R, t, points3D, in_front) or None."""
-    U, _, Vt = np.linalg.svd(E)
-    U = U * np.sign(np.linalg.det(U))  # det +1: the candidates are rotations
-    Vt = Vt * np.sign(np.linalg.det(Vt))
-    best, best_count = None, 0
-    for R in (U @ _E @ Vt, U @ _E.T @ Vt):
-        for t in (U[:, 2], -U[:, 2]):
-            l1, l2 = _depths(R, t, y1, y2)
-            count = int(np.sum((l1 > 0) & (l2 > 0)))
-            if count > best_count:
-                best, best_count = (R, t), count
-    if best is None:
-        return None
-    R, t = best
-    X = triangulate(R, t, y1, y2)
-    in_front = (X[:, 2] > 0) & ((X @ R.T + t)[:, 2] > 0)
-    return R, t, X, in_front
-
-
-def _failed(status: Status, conditioning: float, F, f1=np.nan, f2=np.nan) -> RelativePose:
-    return RelativePose(f1, f2, None, None, None, status, conditioning, F)
-
-
-def pose_from_fundamental(F, K1, K2, x1, x2, *, conditioning: float = np.nan) -> RelativePose:
-    """Steps 8-10: Q' = K2^T F K1 (Hartley's K2 Q K1), its factorisation, cheirality, points."""
-    x1, x2 = _check_correspondences(x1, x2)
-    K1, K2, F = np.asarray(K1, float), np.asarray(K2, float), np.asarray(F, float)
-    E = K2.T @ F @ K1
-    y1, y2 = _rays(K1, x1), _rays(K2, x2)
-    pose = pose_from_essential(E / np.linalg.norm(E), y1, y2)
-    f1, f2 = float(K1[0, 0]), float(K2[0, 0])
-    if pose is None:
-        return _failed(Status.CHEIRALITY, conditioning, F, f1, f2)
-    R, t, X, in_front = pose
-    return RelativePose(f1, f2, R, t, X, Status.OK, conditioning, F, in_front)
-
-
-def calibrated_relative_pose(x1, x2, K1, K2) -> RelativePose:
-    """Section 2.3: relative pose of two calibrated cameras from N >= 8 matches (pixels).
-
-    Q of eq. (8) is estimated linearly in normalised camera coordinates, then factorised.
-    """
-    x1, x2 = _check_correspondences(x1, x2)
-    K1, K2 = np.asarray(K1, float), np.asarray(K2, float)
-    y1, y2 = _rays(K1, x1), _rays(K2, x2)
-    if len(x1) < 8 or not (np.all(np.isfinite(y1)) and np.all(np.isfinite(y2))):
-        return _failed(Status.INVALID, np.nan, None, float(K1[0, 0]), float(K2[0, 0]))
-    E = geometry.eight_point(y1[:, :2], y2[:, :2])
-    F = np.linalg.inv(K2).T @ E @ np.linalg.inv(K1)
-    return pose_from_fundamental(F / np.linalg.norm(F), K1, K2, x1, x2)
-
-
-def uncalibrated_relative_pose(x1, x2, pp1, pp2, *, scale=None,
-                               min_conditioning: float = DEFAULT_MIN_CONDITIONING) -> RelativePose:
-    """Section 3.3 in full: focal lengths, `cam2_from_cam1` and structure from N >= 8 matches.
-
-    Step 1 is the normalised linear F (not robust: for real matches estimate F robustly with
-    `colmap_hartley.solver.fundamental` and call `focal_lengths` and `pose_from_fundamental`).
-    """
-    x1, x2 = _check_correspondences(x1, x2)
-    if len(x1) < 8 or not (np.all(np.isfinite(x1)) and np.all(np.isfinite(x2))):
-        return _failed(Status.INVALID, 0.0, None)
-    F = fundamental_8point(x1, x2)
-    res = focal_lengths(F, pp1, pp2, scale=scale, min_conditioning=min_conditioning)
-    if not res.ok:
-        return _failed(res.status, res.conditioning, F)
-    K1, K2 = geometry.intrinsics(res.f1, pp1), geometry.intrinsics(res.f2, pp2)
-    return pose_from_fundamental(F, K1, K2, x1, x2, conditioning=res.conditioning)
