@@ -2,43 +2,39 @@
 
 The per-pair work (a pair's robust F, its lens, the focal's sensitivity to the lens) is numpy and
 OpenCV on a few thousand matches, independent from pair to pair: a map. It runs on `workers` child
-processes (``python -m colmap_hartley.parallel``) that take pickled chunks of tasks on stdin and
-answer on stdout. Own children rather than `multiprocessing`: "spawn" re-runs the caller's main
-script in every worker (a user's script without a ``__main__`` guard would start over), and "fork"
-would inherit pycolmap's and OpenCV's threads. Each child uses one OpenCV and one BLAS thread, so
-`workers` children use `workers` cores. Every task carries its own inputs and seed: the results
-are those of the serial map, in order.
+processes (``python -m colmap_hartley.parallel``, a `colmap_hartley.workers.Child`) that take pickled
+chunks of tasks on stdin and answer on stdout. Own children rather than `multiprocessing`: "spawn"
+re-runs the caller's main script in every worker (a user's script without a ``__main__`` guard would
+start over), and "fork" would inherit pycolmap's and OpenCV's threads. Each child uses one OpenCV
+and one BLAS thread, so `workers` children use `workers` cores. Every task carries its own inputs
+and seed: the results are those of the serial map, in order.
 
-A child's start costs about a second of imports, more than a small map takes: until a map of
-`min_tasks` tasks has started them, maps run in this process, serially or, for tasks that spend
-their time in code that releases the GIL (OpenCV's robust F), on `workers` threads with one OpenCV
-and one BLAS thread each. Threads gain less than processes (0.65-0.8 of the serial time against
-0.55), so they win up to about 200 pairs; on tasks of many small numpy calls (the lens) they were
-slower than one thread (docs/measurements.md). Every map with one worker runs serially. A child
-that dies leaves its chunk to this process.
+A child's start (its imports) costs more than a small map takes: until a map of `min_tasks` tasks
+has started them, maps run in this process, serially or, for tasks that spend their time in code
+that releases the GIL (OpenCV's robust F), on `workers` threads with one OpenCV and one BLAS thread
+each. Threads gain less than processes, so they win on small maps only; on tasks of many small numpy
+calls (the lens) they were slower than one thread (docs/measurements.md, "The map over pairs").
+Every map with one worker runs serially. A child that dies leaves its chunk to this process.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import pickle
 import queue
-import subprocess
 import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
-from typing import Any
+
+from colmap_hartley import workers
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["PairMap", "one_blas_thread"]
 
 _ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-_HEADER = 8  # bytes of a message's length
 
 
 # OpenBLAS's thread-count setters, by the names numpy's, scipy's and OpenCV's copies export.
@@ -51,9 +47,8 @@ def one_blas_thread() -> Iterator[None]:
     """One OpenBLAS thread in this process while the block runs (the counts are restored after).
 
     The per-pair work is many small tall matrices (a least-squares Jacobian of 5000 x 8): threaded
-    OpenBLAS is slower there, and on a busy machine 40x slower (an SVD of 5000 x 8: 20 ms with the
-    default threads on a loaded 2-core machine, 0.45 ms with one). Found through the libraries this
-    process has loaded (Linux; elsewhere nothing changes)."""
+    OpenBLAS is slower there, and much slower on a busy machine (docs/measurements.md, "The map over
+    pairs"). Found through the libraries this process has loaded (Linux; elsewhere nothing changes)."""
     import ctypes
 
     restore = []
@@ -81,52 +76,19 @@ def one_blas_thread() -> Iterator[None]:
             setter(count)
 
 
-def _send(stream, obj) -> None:
-    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
-    stream.write(len(data).to_bytes(_HEADER, "little"))
-    stream.write(data)
-    stream.flush()
+class _Worker(workers.Child):
+    """A child of `_serve`, on one OpenCV and one BLAS thread."""
 
-
-def _read(stream) -> bytes:
-    header = stream.read(_HEADER)
-    if len(header) < _HEADER:
-        raise EOFError("the worker closed its output")
-    size = int.from_bytes(header, "little")
-    data = stream.read(size)
-    if len(data) < size:
-        raise EOFError("the worker's message was cut off")
-    return data
-
-
-def _receive(stream) -> Any:
-    return pickle.loads(_read(stream))
-
-
-class _Worker:
     def __init__(self):
-        env = dict(os.environ, **{name: "1" for name in _ONE_THREAD})
         # This package (from a checkout too) and whatever the caller can import: the tasks' functions.
-        paths = [str(Path(__file__).resolve().parents[1]), *(p for p in sys.path if p)]
-        env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
-        self.proc = subprocess.Popen([sys.executable, "-m", "colmap_hartley.parallel"], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, env=env)
+        super().__init__("colmap_hartley.parallel", env=workers.child_env(*sys.path, **dict.fromkeys(_ONE_THREAD, "1")))
 
     def run(self, fn: Callable, chunk: list) -> list:
-        _send(self.proc.stdin, (fn, chunk))
-        ok, value = _receive(self.proc.stdout)
+        workers.send(self.proc.stdin, (fn, chunk))
+        ok, value = workers.receive(self.proc.stdout)
         if not ok:
             raise RuntimeError(f"a per-pair task failed in a worker: {value}")
         return value
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self.proc.stdin.close()
-                self.proc.wait(timeout=5)
-            except (OSError, subprocess.TimeoutExpired):
-                self.proc.kill()
-                self.proc.wait()
 
 
 class PairMap:
@@ -198,7 +160,7 @@ class PairMap:
         except BaseException:
             self.close()  # Ctrl-C or a failed task: the children stop with the run
             raise
-        if any(w.proc.poll() is not None for w in self._children):
+        if not all(w.alive() for w in self._children):
             self.close()  # a dead child: the next map starts new ones
         return results
 
@@ -248,7 +210,7 @@ def _serve() -> None:
     sys.stdout = sys.stderr  # a task's print must not corrupt the replies
     while True:
         try:
-            data = _read(stdin)
+            data = workers.read(stdin)
         except EOFError:
             return
         try:
@@ -256,7 +218,7 @@ def _serve() -> None:
             reply = (True, [fn(t) for t in chunk])
         except Exception:
             reply = (False, traceback.format_exc(limit=3).strip().splitlines()[-1])
-        _send(stdout, reply)
+        workers.send(stdout, reply)
 
 
 if __name__ == "__main__":
