@@ -38,7 +38,9 @@ from colmap_hartley.calibrate import focal_fit, pairs
 from colmap_hartley.calibrate import stage as calibrate_stage
 from colmap_hartley.colmap import database, features, mapping, matching
 from colmap_hartley.colmap.conventions import default_focal
-from colmap_hartley.export import render as export
+from colmap_hartley.export.ply import write_ply
+from colmap_hartley.export.render import tile_pngs
+from colmap_hartley.export.worker import RenderWorker, render_png
 from colmap_hartley.options import InitOptions, as_dict
 from colmap_hartley.parallel import PairMap, one_blas_thread
 from colmap_hartley.report import REPORT_NAME, CollectionReport, Report, build_report
@@ -325,13 +327,13 @@ def select(db_path: Path, output: Path, result: mapping.MappingResult, options: 
 
 
 def export_model(rec: pycolmap.Reconstruction, output: Path, options: InitOptions, caption: list[str] = (),
-                 worker: export.RenderWorker | None = None) -> dict:
+                 worker: RenderWorker | None = None) -> dict:
     """points.ply and points.png (with `caption` lines written on it) of the model."""
-    out = {"ply": str(output / "points.ply"), "num_points": export.write_ply(rec, output / "points.ply")}
+    out = {"ply": str(output / "points.ply"), "num_points": write_ply(rec, output / "points.ply")}
     if options.export.render:
         png = output / "points.png"
-        export.render_png(rec, png, width=options.export.width, height=options.export.height, caption=caption,
-                          worker=worker)
+        render_png(rec, png, width=options.export.width, height=options.export.height, caption=caption,
+                   worker=worker)
         out["png"] = str(png) if png.exists() else None
     return out
 
@@ -380,7 +382,7 @@ def _name_list(names: list[str], limit: int = 8) -> str:
 
 def _scene(db_path: Path, image_path: Path | None, folder: Path, snap: database.Snapshot, options: InitOptions,
            progress: bool, timings: Timings, *, reconstruct: bool, restrict: bool,
-           caption: Callable[[pycolmap.Reconstruction], list[str]], worker: export.RenderWorker | None,
+           caption: Callable[[pycolmap.Reconstruction], list[str]], worker: RenderWorker | None,
            pool: PairMap) -> Report:
     """The stages of one scene (`snap` holds its images only), its outputs in `folder`; its report."""
     with timings.stage("pairs"):
@@ -428,7 +430,7 @@ def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bo
         backup = prepare_database(db_path, image_path, options.lock_timeout)
         prepare_output(output, overwrite)
     # The renderer starts now and waits: its start overlaps with the stages before the export.
-    worker = export.RenderWorker(options.export.width, options.export.height) \
+    worker = RenderWorker(options.export.width, options.export.height) \
         if reconstruct and options.export.render else None
     pool = PairMap(options.num_threads)
     try:
@@ -442,7 +444,7 @@ def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bo
 
 
 def _stages(db_path: Path, image_path: Path | None, output: Path, options: InitOptions, progress: bool,
-            timings: Timings, backup: Path | None, worker: export.RenderWorker | None, pool: PairMap, *,
+            timings: Timings, backup: Path | None, worker: RenderWorker | None, pool: PairMap, *,
             reconstruct: bool) -> Report | CollectionReport:
     matched = None
     if image_path is not None:
@@ -497,7 +499,7 @@ def _stages(db_path: Path, image_path: Path | None, output: Path, options: InitO
                                   matching=None if matched is None else matched.to_json(), options=as_dict(options))
     pngs = [Path(r.export["png"]) for r in reports if r is not None and (r.export or {}).get("png")]
     if pngs:
-        overview = export.tile_pngs(pngs, output / "scenes.png")
+        overview = tile_pngs(pngs, output / "scenes.png")
         collection.export = {"png": None if overview is None else str(overview)}
     timings.set_on(collection)
     collection.write(output)

@@ -9,7 +9,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_hartley.export import render as export
+from colmap_hartley.export.ply import points_and_colours, write_ply
+from colmap_hartley.export.view import camera_records, choose_view
+from colmap_hartley.export.worker import RenderWorker, render_png
 
 o3d = pytest.importorskip("open3d")
 
@@ -48,7 +50,7 @@ def synthetic_model() -> pycolmap.Reconstruction:
 def test_write_ply_round_trip(tmp_path) -> None:
     rec, xyz, rgb = _reconstruction_with_points(257)
     path = tmp_path / "sub" / "points.ply"
-    assert export.write_ply(rec, path) == 257
+    assert write_ply(rec, path) == 257
     pcd = o3d.io.read_point_cloud(str(path))
     assert len(pcd.points) == 257
     # Points are written in point-id order, which is insertion order here.
@@ -60,14 +62,14 @@ def test_write_ply_round_trip(tmp_path) -> None:
 def test_write_ply_empty(tmp_path, caplog: pytest.LogCaptureFixture) -> None:
     path = tmp_path / "empty.ply"
     with caplog.at_level(logging.WARNING):
-        assert export.write_ply(pycolmap.Reconstruction(), path) == 0
+        assert write_ply(pycolmap.Reconstruction(), path) == 0
     assert "no 3D points" in caplog.text
     assert len(o3d.io.read_point_cloud(str(path)).points) == 0
 
 
 def _render_or_skip(rec, path, caplog, **kwargs) -> np.ndarray:
     with caplog.at_level(logging.WARNING):
-        export.render_png(rec, path, **kwargs)
+        render_png(rec, path, **kwargs)
     if not path.exists():
         pytest.skip(f"offscreen rendering is not possible on this machine: {caplog.text.strip()}")
     image = cv2.imread(str(path))
@@ -109,7 +111,7 @@ def test_render_png_failure_is_a_warning(synthetic_model, tmp_path, caplog, monk
     monkeypatch.setenv("VK_DRIVER_FILES", str(tmp_path / "no_such_icd.json"))
     path = tmp_path / "never.png"
     with caplog.at_level(logging.WARNING):
-        export.render_png(synthetic_model, path, width=160, height=120, backends=("filament",))
+        render_png(synthetic_model, path, width=160, height=120, backends=("filament",))
     assert not path.exists()
     assert "no PNG written" in caplog.text
 
@@ -120,20 +122,20 @@ def test_render_worker_draws_what_a_one_shot_child_draws(synthetic_model, tmp_pa
     caption = ["scene 0 of 2: 8 of 8 photos registered", "photos: a.jpg, b.jpg"]
     one_shot = tmp_path / "one.png"
     expected = _render_or_skip(synthetic_model, one_shot, caplog, width=320, height=240)
-    export.render_png(synthetic_model, one_shot, width=320, height=240, caption=caption)
+    render_png(synthetic_model, one_shot, width=320, height=240, caption=caption)
     expected = cv2.imread(str(one_shot))
-    worker = export.RenderWorker(320, 240)
+    worker = RenderWorker(320, 240)
     try:
         for i in range(2):
             path = tmp_path / f"worker{i}.png"
-            export.render_png(synthetic_model, path, width=320, height=240, caption=caption, worker=worker)
+            render_png(synthetic_model, path, width=320, height=240, caption=caption, worker=worker)
             image = cv2.imread(str(path))
             assert image.shape == expected.shape
             assert np.mean(np.abs(image.astype(int) - expected.astype(int)) > 8) < 0.01
             assert worker.proc.poll() is None
         worker.proc.kill()
         worker.proc.wait()
-        export.render_png(synthetic_model, tmp_path / "after.png", width=320, height=240, worker=worker)
+        render_png(synthetic_model, tmp_path / "after.png", width=320, height=240, worker=worker)
         after = cv2.imread(str(tmp_path / "after.png"))
         assert after.shape == (240, 320, 3) and after.min() != after.max()
     finally:
@@ -145,13 +147,13 @@ def test_render_worker_draws_what_a_one_shot_child_draws(synthetic_model, tmp_pa
 
 def test_render_png_rejects_unknown_backend(synthetic_model, tmp_path) -> None:
     with pytest.raises(ValueError, match="Unknown rendering backend"):
-        export.render_png(synthetic_model, tmp_path / "x.png", backends=("vulkan",))
+        render_png(synthetic_model, tmp_path / "x.png", width=160, height=120, backends=("vulkan",))
 
 
 def test_view_frames_cameras_and_ignores_outliers(synthetic_model) -> None:
-    xyz, _ = export._points_and_colours(synthetic_model)
-    cameras = export._camera_records(synthetic_model)
-    view, depth = export._choose_view(xyz, cameras, 4 / 3)
+    xyz, _ = points_and_colours(synthetic_model)
+    cameras = camera_records(synthetic_model)
+    view, depth = choose_view(xyz, cameras, 4 / 3)
     assert len(cameras) == 8 and depth > 0
     # The outliers at 500-2500 units do not push the eye away: it stays at the cameras' scale (~5).
     assert np.linalg.norm(view.eye - view.target) < 50
