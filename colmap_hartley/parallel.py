@@ -84,8 +84,8 @@ class _Worker(workers.Child):
         super().__init__("colmap_hartley.parallel", env=workers.child_env(*sys.path, **dict.fromkeys(_ONE_THREAD, "1")))
 
     def run(self, fn: Callable, chunk: list) -> list:
-        workers.send(self.proc.stdin, (fn, chunk))
-        ok, value = workers.receive(self.proc.stdout)
+        workers.send_message(self.proc.stdin, (fn, chunk))
+        ok, value = workers.receive_message(self.proc.stdout)
         if not ok:
             raise RuntimeError(f"a per-pair task failed in a worker: {value}")
         return value
@@ -210,7 +210,7 @@ def _serve() -> None:
     sys.stdout = sys.stderr  # a task's print must not corrupt the replies
     while True:
         try:
-            data = workers.read(stdin)
+            data = workers.read_message(stdin)
         except EOFError:
             return
         try:
@@ -218,7 +218,7 @@ def _serve() -> None:
             reply = (True, [fn(t) for t in chunk])
         except Exception:
             reply = (False, traceback.format_exc(limit=3).strip().splitlines()[-1])
-        workers.send(stdout, reply)
+        workers.send_message(stdout, reply)
 
 
 if __name__ == "__main__":

@@ -3,9 +3,10 @@ render worker (`export.worker`).
 
 A child is ``python -m MODULE ARGS`` with this package first on its PYTHONPATH, so that it imports
 the same code as its parent (also from a checkout that is not installed). Messages go on its stdin
-and stdout either as length-prefixed pickles (`send`, `read`, `receive`) or as JSON lines (`send_line`,
-`read_lines`; a prefix picks the replies out of what libraries print on the same stdout). `Child.close`
-ends it: stdin closed (the child's loop ends at EOF), then killed if it has not exited in time.
+and stdout either as length-prefixed pickles (`send_message`, `read_message`, `receive_message`) or
+as JSON lines (`send_line`, `read_lines`; a prefix picks the replies out of what libraries print on
+the same stdout). `Child.close` ends it: stdin closed (the child's loop ends at EOF), then killed if
+it has not exited in time.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["Child", "child_env", "read", "read_lines", "receive", "send", "send_line"]
+__all__ = ["Child", "child_env", "read_lines", "read_message", "receive_message", "send_line", "send_message"]
 
 #: The folder that holds the `colmap_hartley` package.
 PACKAGE_ROOT = str(Path(__file__).resolve().parents[1])
@@ -57,7 +58,7 @@ class Child:
                 self.proc.wait()
 
 
-def send(stream: IO[bytes], obj: Any) -> None:
+def send_message(stream: IO[bytes], obj: Any) -> None:
     """`obj` pickled, after its length."""
     data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
     stream.write(len(data).to_bytes(_HEADER, "little"))
@@ -65,7 +66,7 @@ def send(stream: IO[bytes], obj: Any) -> None:
     stream.flush()
 
 
-def read(stream: IO[bytes]) -> bytes:
+def read_message(stream: IO[bytes]) -> bytes:
     """The next message's bytes (still pickled); EOFError when the other side closed its end."""
     header = stream.read(_HEADER)
     if len(header) < _HEADER:
@@ -77,9 +78,9 @@ def read(stream: IO[bytes]) -> bytes:
     return data
 
 
-def receive(stream: IO[bytes]) -> Any:
+def receive_message(stream: IO[bytes]) -> Any:
     """The next message, unpickled."""
-    return pickle.loads(read(stream))
+    return pickle.loads(read_message(stream))
 
 
 def send_line(stream: IO[str], obj: Any, prefix: str = "") -> None:

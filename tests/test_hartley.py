@@ -92,7 +92,7 @@ def test_conditioning_falls_to_zero_as_axes_meet():
     C2 = np.array([4.0, 0.0, 0.0])
     conds = []
     for offset in [2.0, 1.0, 0.5, 0.1, 0.01, 0.0]:
-        R = synthetic.look_at(C2, np.array([0.0, offset, 10.0]))
+        R = synthetic.aimed_camera(C2, np.array([0.0, offset, 10.0]))
         F = synthetic.fundamental_from_pose(K, K, R, -R @ C2)
         conds.append(hartley.focal_lengths(F, K[:2, 2], K[:2, 2]).conditioning)
     assert all(a > b for a, b in zip(conds, conds[1:]))

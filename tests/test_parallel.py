@@ -21,6 +21,9 @@ def _square(x):
 
 
 def _pid(_):
+    import time
+
+    time.sleep(0.01)  # long enough for both workers to take chunks on a loaded machine
     return os.getpid()
 
 

@@ -228,7 +228,7 @@ def _lens_scene(rng, *, n_cams=5, k1=-0.2, focal=1380.0, noise_px=0.4, outliers=
     for i in range(n_cams):
         a = np.radians(np.linspace(-40, 40, n_cams)[i] + rng.uniform(-3, 3))
         C = np.array([10 * np.sin(a), rng.uniform(-1.5, 1.5), -10 * np.cos(a)])
-        R = synthetic.look_at(C, rng.uniform([-1.5, -1.0, -1.0], [1.5, 1.0, 1.0]), roll=rng.uniform(-0.2, 0.2))
+        R = synthetic.aimed_camera(C, rng.uniform([-1.5, -1.0, -1.0], [1.5, 1.0, 1.0]), roll=rng.uniform(-0.2, 0.2))
         K = geometry.intrinsics(focal, (w / 2, h / 2))
         Xc = (X - C) @ R.T
         y = Xc[:, :2] / Xc[:, 2:3]

@@ -23,7 +23,7 @@ from colmap_hartley.export.view import choose_view, drawable_points, frustum_lin
 from colmap_hartley.solver import geometry
 from colmap_hartley.validation import check_fields
 
-__all__ = ["BACKENDS", "REPLY_PREFIX", "ExportOptions", "draw_caption", "main", "render_files", "tile_pngs"]
+__all__ = ["BACKENDS", "REPLY_PREFIX", "ExportOptions", "child_main", "draw_caption", "render_files", "tile_pngs"]
 
 BACKENDS = ("filament", "legacy")
 _BACKGROUND = (1.0, 1.0, 1.0)
@@ -241,7 +241,7 @@ def serve(width: int, height: int) -> None:
         workers.send_line(sys.stdout, reply, REPLY_PREFIX)
 
 
-def main(argv: list[str] | None = None) -> int:
+def child_main(argv: list[str] | None = None) -> int:
     """Child-process entry point: ``python -m colmap_hartley.export.render POINTS CAMERAS PNG --width W
     --height H`` (one picture) or ``... --serve --width W --height H`` (a render worker)."""
     parser = argparse.ArgumentParser(description="Render a PLY and camera frusta to a PNG (offscreen).")
@@ -266,4 +266,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(child_main())

@@ -27,7 +27,7 @@ __all__ = [
     "FitStats",
     "FundamentalEstimate",
     "FundamentalOptions",
-    "Status",
+    "FundamentalStatus",
     "estimate_fundamental",
     "homography_ratio",
     "refine_fundamental",
@@ -59,7 +59,7 @@ class FundamentalOptions:
                      non_negative=("max_pairs_per_image",))
 
 
-class Status(StrEnum):
+class FundamentalStatus(StrEnum):
     OK = "ok"
     TOO_FEW = "too few correspondences"  # fewer than 8 finite, distinct matches
     FAILED = "no model found"  # RANSAC found none, or fewer than 8 inliers
@@ -86,11 +86,11 @@ class FundamentalEstimate:
     inlier_mask: np.ndarray
     num_inliers: int
     stats: FitStats
-    status: Status = Status.OK
+    status: FundamentalStatus = FundamentalStatus.OK
 
     @property
     def ok(self) -> bool:
-        return self.status is Status.OK
+        return self.status is FundamentalStatus.OK
 
 
 def _robust_cost(r: np.ndarray, loss: str, f_scale: float) -> float:
@@ -163,7 +163,7 @@ def refine_fundamental(
                                            "nfev": sol.nfev}
 
 
-def _failure(n: int, status: Status, t0: float, detail: str = "") -> FundamentalEstimate:
+def _failure(n: int, status: FundamentalStatus, t0: float, detail: str = "") -> FundamentalEstimate:
     return FundamentalEstimate(F=np.full((3, 3), np.nan), inlier_mask=np.zeros(n, dtype=bool), num_inliers=0,
                                stats=FitStats(n, time_s=time.perf_counter() - t0, detail=detail), status=status)
 
@@ -226,13 +226,13 @@ def estimate_fundamental(x1: np.ndarray, x2: np.ndarray, options: FundamentalOpt
     n = len(x1)
     idx, why = _finite_distinct(x1, x2)
     if why:
-        return _failure(n, Status.TOO_FEW, t0, why)
+        return _failure(n, FundamentalStatus.TOO_FEW, t0, why)
     y1, y2 = x1[idx], x2[idx]
     F, inl = _magsac(y1, y2, options, seed)
     if F is None:
-        return _failure(n, Status.FAILED, t0, inl)
+        return _failure(n, FundamentalStatus.FAILED, t0, inl)
     if inl.sum() < 8:
-        return _failure(n, Status.FAILED, t0, "fewer than 8 inliers")
+        return _failure(n, FundamentalStatus.FAILED, t0, "fewer than 8 inliers")
     sigma, refined = float("nan"), False
     if refine:
         F, inl, sigma, refined = _refine(F, inl, y1, y2, options.max_error)

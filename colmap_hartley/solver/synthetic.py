@@ -12,8 +12,7 @@ from typing import Literal
 
 import numpy as np
 
-from colmap_hartley.solver.geometry import intrinsics, project, rotation, skew
-from colmap_hartley.solver.geometry import look_at as geometry_look_at
+from colmap_hartley.solver.geometry import intrinsics, look_at, project, rotation, skew
 
 Kind = Literal["general", "axes_intersect", "parallel_axes", "forward"]
 KINDS: tuple[Kind, ...] = ("general", "axes_intersect", "parallel_axes", "forward")
@@ -65,12 +64,12 @@ def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
     return rotation(np.asarray(axis, float) / np.linalg.norm(axis) * angle)
 
 
-def look_at(centre: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
+def aimed_camera(centre: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
     """Rotation cam_from_world of a camera at `centre` whose optical axis (+z) points at `target`,
     image y along world +y where it can (else +x), turned by `roll` about its axis."""
     z = np.asarray(target, float) - centre
     down = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 * np.linalg.norm(z) else np.array([1.0, 0.0, 0.0])
-    return rotation_about(np.array([0.0, 0.0, 1.0]), roll) @ geometry_look_at(centre, target, -down)
+    return rotation_about(np.array([0.0, 0.0, 1.0]), roll) @ look_at(centre, target, -down)
 
 
 def _random_camera(rng: np.random.Generator, focal_range: tuple[float, float], pp_offset: float):
@@ -97,13 +96,13 @@ def _pose(rng: np.random.Generator, kind: Kind, depth: float):
     if kind == "axes_intersect":
         # Both cameras fixate a point of camera 1's optical axis: a ring or turntable.
         target = np.array([0.0, 0.0, depth * rng.uniform(0.7, 1.3)])
-        return look_at(C2, target, rng.uniform(-0.3, 0.3)), C2
+        return aimed_camera(C2, target, rng.uniform(-0.3, 0.3)), C2
     # Oblique: camera 2 looks at a point well off camera 1's axis, out of the plane of camera 1's axis
     # and the baseline, so that the optical axes are skew.
     normal = np.cross(np.array([0.0, 0.0, 1.0]), C2)
     normal /= np.linalg.norm(normal)
     target = scene_centre + normal * rng.uniform(0.1, 0.25) * depth * rng.choice([-1.0, 1.0])
-    return look_at(C2, target, rng.uniform(-0.5, 0.5)), C2
+    return aimed_camera(C2, target, rng.uniform(-0.5, 0.5)), C2
 
 
 def _visible_points(
@@ -183,7 +182,7 @@ def paper_scene(rng: np.random.Generator, *, noise_px: float = 0.0, n_points: in
     depth = 10.0
     C2 = np.array([3.0, 1.0, 0.5])
     target = np.array([-0.8, 1.2, depth])
-    R2 = look_at(C2, target, roll=0.2)
+    R2 = aimed_camera(C2, target, roll=0.2)
     t = -R2 @ C2
     scale = np.linalg.norm(t)
     X = _visible_points(rng, K, size, K, size, R2, t, depth, n_points)
@@ -268,7 +267,7 @@ def random_multi_view(rng: np.random.Generator, *, n_images: int = 8, size: tupl
     for i in range(n_images):
         az, el, dist = rng.uniform(-1.2, 1.2), rng.uniform(-0.2, 0.7), rng.uniform(6.0, 9.0)
         C = dist * np.array([np.sin(az) * np.cos(el), -np.sin(el), -np.cos(az) * np.cos(el)])
-        R = look_at(C, rng.uniform(-1.2, 1.2, 3), roll=rng.uniform(-0.4, 0.4))
+        R = aimed_camera(C, rng.uniform(-1.2, 1.2, 3), roll=rng.uniform(-0.4, 0.4))
         f = w * float(np.exp(rng.uniform(np.log(focal_range[0]), np.log(focal_range[1]))))
         pp, wi, hi = np.array([w / 2.0, h / 2.0]), w, h
         if crop is not None:
