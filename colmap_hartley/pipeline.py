@@ -288,7 +288,7 @@ def build_seed_model(db_path: Path, snap: database.Snapshot, images: dict[str, d
     return rec
 
 
-def _write_split(db_path: Path, model: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
+def _write_split(db_path: Path, model: pycolmap.Reconstruction, *, timeout: float) -> pycolmap.Reconstruction:
     """The cameras the selection split, into the database (one transaction per shared camera); the
     model with the database's new camera ids, so that COLMAP's mapper can continue from it."""
     db = database.read_images(db_path)
@@ -298,7 +298,7 @@ def _write_split(db_path: Path, model: pycolmap.Reconstruction) -> pycolmap.Reco
     cameras, camera_of = {}, {}
     for ims in by_db_camera.values():
         if len({im.camera_id for im in ims}) > 1:
-            ids = database.split_camera(db_path, [im.name for im in ims])
+            ids = database.split_camera(db_path, [im.name for im in ims], timeout=timeout)
             for im in ims:
                 camera_of[im.image_id] = ids[im.name]
                 cameras[ids[im.name]] = model.cameras[im.camera_id]
@@ -315,8 +315,8 @@ def select(db_path: Path, output: Path, result: mapping.MappingResult, options: 
         return None
     index = next(i for i, m in result.models.items() if m is best)
     sel = model_selection.select_model(best, options.selection, num_threads=options.num_threads, seed=options.seed,
-                                 write_split=lambda m: _write_split(db_path, m), db_path=db_path,
-                                 image_names=names if restrict else ())
+                                 write_split=lambda m: _write_split(db_path, m, timeout=options.lock_timeout),
+                                 db_path=db_path, image_names=names if restrict else ())
     for d in sel.decisions:
         logger.info("model selection, %s: %s (%s)", d.what, d.choice, d.why)
     result.models[index] = sel.model

@@ -78,6 +78,7 @@ SUBSET_KINDS = ["whole", "pairs", "triples"]
 NUM_THREADS = 2
 EXTRACTION_THREADS = 1  # deterministic image ids (see build_shared_db)
 SEED = 0
+LOCK_TIMEOUT = load_options().lock_timeout
 NUM_TRIPLES = 5
 CAMERA_SENSOR = int(pycolmap.SensorType.CAMERA.value)
 
@@ -317,7 +318,8 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
             res["timings_s"]["map"] = round(time.perf_counter() - t, 3)
         elif method == "oracle":
             recs = database.read_images(db)
-            database.write_focal_lengths(db, {recs[n].camera_id: s.focal[n] for n in names}, set_prior=True)
+            database.write_focal_lengths(db, {recs[n].camera_id: s.focal[n] for n in names}, set_prior=True,
+                                        timeout=LOCK_TIMEOUT)
             res["focal_before"] = db_focals(db)
             t = time.perf_counter()
             res["models"] = _incremental(db, work, work / "sparse")

@@ -11,6 +11,7 @@ import pytest
 
 from colmap_hartley.colmap import database as dbm
 from colmap_hartley.colmap.database import DatabaseError
+from colmap_hartley.colmap.database import write as dbw
 
 
 def _synthetic_db(path: Path, *, num_images: int = 4, num_points: int = 60, seed: int = 0,
@@ -54,16 +55,16 @@ def _integrity(path: Path) -> str:
 
 
 def test_check_accepts_pycolmap_databases(tmp_path: Path, syn_db: Path) -> None:
-    dbm.check_database(syn_db)
+    dbm.check_database(syn_db, timeout=10.0)
     empty = tmp_path / "empty.db"
     pycolmap.Database.open(str(empty)).close()
-    dbm.check_database(empty)
+    dbm.check_database(empty, timeout=10.0)
 
 
 def test_check_rejects_missing_path_without_creating_it(tmp_path: Path) -> None:
     missing = tmp_path / "nope.db"
     with pytest.raises(DatabaseError, match="not found"):
-        dbm.check_database(missing)
+        dbm.check_database(missing, timeout=10.0)
     assert not missing.exists()
 
 
@@ -71,7 +72,7 @@ def test_check_rejects_text_file(tmp_path: Path) -> None:
     text = tmp_path / "db.db"
     text.write_text("this is not a database\n")
     with pytest.raises(DatabaseError, match="not an SQLite file"):
-        dbm.check_database(text)
+        dbm.check_database(text, timeout=10.0)
     assert text.read_text() == "this is not a database\n"
 
 
@@ -79,7 +80,7 @@ def test_check_rejects_zero_byte_and_empty_sqlite(tmp_path: Path) -> None:
     zero = tmp_path / "zero.db"
     zero.touch()
     with pytest.raises(DatabaseError, match="empty"):
-        dbm.check_database(zero)
+        dbm.check_database(zero, timeout=10.0)
     empty_sqlite = tmp_path / "empty_sqlite.db"
     conn = sqlite3.connect(empty_sqlite)
     conn.execute("CREATE TABLE something (x INTEGER)")
@@ -87,13 +88,13 @@ def test_check_rejects_zero_byte_and_empty_sqlite(tmp_path: Path) -> None:
     conn.close()
     before = empty_sqlite.read_bytes()
     with pytest.raises(DatabaseError, match="not a COLMAP database"):
-        dbm.check_database(empty_sqlite)
+        dbm.check_database(empty_sqlite, timeout=10.0)
     assert empty_sqlite.read_bytes() == before  # not "repaired" by creating COLMAP's tables
 
 
 def test_check_rejects_directory(tmp_path: Path) -> None:
     with pytest.raises(DatabaseError, match="not a file"):
-        dbm.check_database(tmp_path)
+        dbm.check_database(tmp_path, timeout=10.0)
 
 
 def test_check_rejects_old_schema(tmp_path: Path, syn_db: Path) -> None:
@@ -106,9 +107,9 @@ def test_check_rejects_old_schema(tmp_path: Path, syn_db: Path) -> None:
     dst.commit()
     dst.close()
     with pytest.raises(DatabaseError, match="older schema"):
-        dbm.check_database(old)
+        dbm.check_database(old, timeout=10.0)
     backup = dbm.upgrade_database(old)  # pycolmap migrates it in place
-    dbm.check_database(old)
+    dbm.check_database(old, timeout=10.0)
     assert backup.exists()
 
 
@@ -122,7 +123,7 @@ def test_check_rejects_missing_column(tmp_path: Path, syn_db: Path) -> None:
     conn.commit()
     conn.close()
     with pytest.raises(DatabaseError, match="lacks column"):
-        dbm.check_database(bad)
+        dbm.check_database(bad, timeout=10.0)
 
 
 # ---------------------------------------------------------------------------- backup
@@ -132,10 +133,10 @@ def test_backup_keeps_the_first_copy(syn_db: Path) -> None:
     original = _dump(syn_db)
     backup = dbm.backup_database(syn_db)
     assert backup == syn_db.with_name("project.db.hartley-backup")
-    dbm.check_database(backup)
+    dbm.check_database(backup, timeout=10.0)
     assert _dump(backup) == original
     cam_id = original[0][0]
-    dbm.write_focal_lengths(syn_db, {cam_id: 999.0}, set_prior=True)
+    dbm.write_focal_lengths(syn_db, {cam_id: 999.0}, set_prior=True, timeout=10.0)
     again = dbm.backup_database(syn_db)
     assert again == backup
     assert _dump(backup) == original  # never overwritten with the modified database
@@ -237,7 +238,7 @@ def test_write_focal_lengths_round_trip(syn_db: Path) -> None:
     recs = dbm.read_images(syn_db)
     cams = sorted({r.camera_id for r in recs.values()})
     focals = {c: 1000.0 + 10 * c for c in cams[:2]}
-    assert dbm.write_focal_lengths(syn_db, focals, set_prior=False) == []
+    assert dbm.write_focal_lengths(syn_db, focals, set_prior=False, timeout=10.0) == []
     after = {r.camera_id: r for r in dbm.read_images(syn_db).values()}
     for c in cams:
         before = next(r for r in recs.values() if r.camera_id == c)
@@ -248,7 +249,7 @@ def test_write_focal_lengths_round_trip(syn_db: Path) -> None:
             assert after[c].has_prior_focal_length is False
         else:
             assert after[c] == before
-    dbm.write_focal_lengths(syn_db, {cams[0]: 1234.5}, set_prior=True)
+    dbm.write_focal_lengths(syn_db, {cams[0]: 1234.5}, set_prior=True, timeout=10.0)
     with pycolmap.Database.open(str(syn_db)) as db:  # pycolmap reads what we wrote
         cam = db.read_camera(cams[0])
     assert cam.focal_length == 1234.5 and cam.has_prior_focal_length
@@ -262,7 +263,7 @@ def test_write_pinhole_sets_fx_and_fy(syn_db: Path) -> None:
     conn.execute("UPDATE cameras SET model = 1, params = ? WHERE camera_id = ?", (params, cam_id))
     conn.commit()
     conn.close()
-    dbm.write_focal_lengths(syn_db, {cam_id: 900.0}, set_prior=False)
+    dbm.write_focal_lengths(syn_db, {cam_id: 900.0}, set_prior=False, timeout=10.0)
     r = next(r for r in dbm.read_images(syn_db).values() if r.camera_id == cam_id)
     assert r.model == "PINHOLE" and r.params == (900.0, 900.0, 512.0, 384.0)
 
@@ -272,9 +273,9 @@ def test_write_respects_user_priors(tmp_path: Path) -> None:
     _synthetic_db(path, prior=True)
     before = _dump(path)
     cams = [row[0] for row in before]
-    assert dbm.write_focal_lengths(path, {c: 777.0 for c in cams}, set_prior=True) == cams
+    assert dbm.write_focal_lengths(path, {c: 777.0 for c in cams}, set_prior=True, timeout=10.0) == cams
     assert _dump(path) == before
-    assert dbm.write_focal_lengths(path, {cams[0]: 777.0}, set_prior=True, overwrite_priors=True) == []
+    assert dbm.write_focal_lengths(path, {cams[0]: 777.0}, set_prior=True, overwrite_priors=True, timeout=10.0) == []
     assert dbm.focal_length(next(r for r in dbm.read_images(path).values() if r.camera_id == cams[0])) == 777.0
 
 
@@ -283,7 +284,7 @@ def test_write_rejects_bad_focal(syn_db: Path) -> None:
     cam = before[0][0]
     for bad in (0.0, -5.0, float("nan"), float("inf")):
         with pytest.raises(ValueError):
-            dbm.write_focal_lengths(syn_db, {cam: bad}, set_prior=False)
+            dbm.write_focal_lengths(syn_db, {cam: bad}, set_prior=False, timeout=10.0)
     assert _dump(syn_db) == before
 
 
@@ -292,7 +293,7 @@ def test_write_rolls_back_on_unknown_camera(syn_db: Path) -> None:
     cams = [row[0] for row in before]
     # The unknown id sorts last, so the known cameras were already updated when it fails.
     with pytest.raises(DatabaseError, match="not in database"):
-        dbm.write_focal_lengths(syn_db, {**{c: 555.0 for c in cams}, 10_000: 555.0}, set_prior=True)
+        dbm.write_focal_lengths(syn_db, {**{c: 555.0 for c in cams}, 10_000: 555.0}, set_prior=True, timeout=10.0)
     assert _dump(syn_db) == before
     assert _integrity(syn_db) == "ok"
 
@@ -302,7 +303,7 @@ def test_write_rolls_back_on_interrupt_mid_write(syn_db: Path, monkeypatch: pyte
                                                  exc: type[BaseException]) -> None:
     before = _dump(syn_db)
     cams = [row[0] for row in before]
-    real = dbm._encode_params
+    real = dbw._encode_params
     calls = {"n": 0}
 
     def flaky(*args, **kwargs):
@@ -311,14 +312,14 @@ def test_write_rolls_back_on_interrupt_mid_write(syn_db: Path, monkeypatch: pyte
             raise exc()
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(dbm, "_encode_params", flaky)
+    monkeypatch.setattr(dbw, "_encode_params", flaky)
     with pytest.raises(exc):
-        dbm.write_focal_lengths(syn_db, {c: 555.0 for c in cams}, set_prior=True)
+        dbm.write_focal_lengths(syn_db, {c: 555.0 for c in cams}, set_prior=True, timeout=10.0)
     assert calls["n"] == 3
     assert _dump(syn_db) == before
     assert _integrity(syn_db) == "ok"
-    monkeypatch.setattr(dbm, "_encode_params", real)
-    dbm.write_focal_lengths(syn_db, {cams[0]: 555.0}, set_prior=True)  # not left locked
+    monkeypatch.setattr(dbw, "_encode_params", real)
+    dbm.write_focal_lengths(syn_db, {cams[0]: 555.0}, set_prior=True, timeout=10.0)  # not left locked
 
 
 def test_write_waits_for_and_reports_a_locked_database(syn_db: Path) -> None:
@@ -350,8 +351,8 @@ def test_split_camera_undoes_share_camera(tmp_path: Path) -> None:
     _synthetic_db(path)
     before = dbm.read_images(path)
     names = sorted(before)
-    target = dbm.share_camera(path, names)
-    ids = dbm.split_camera(path, names)
+    target = dbm.share_camera(path, names, timeout=10.0)
+    ids = dbm.split_camera(path, names, timeout=10.0)
     assert ids[names[0]] == target and len(set(ids.values())) == len(names)
     after = dbm.read_images(path)
     for n in names:
@@ -365,4 +366,4 @@ def test_split_camera_undoes_share_camera(tmp_path: Path) -> None:
             assert db.read_rig(frame.rig_id).ref_sensor_id.id == im.camera_id
     assert _integrity(path) == "ok"
     with pytest.raises(DatabaseError, match="do not share"):
-        dbm.split_camera(path, names)
+        dbm.split_camera(path, names, timeout=10.0)

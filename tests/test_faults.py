@@ -475,7 +475,7 @@ def test_temporaries_of_dead_runs_are_removed(tmp_path):
 def test_reading_a_database_leaves_no_files_beside_it(user_db):
     """A `mode=ro` reader of a WAL database leaves -wal and -shm behind (the readers did before issue 12)."""
     before, digest = listing(user_db.parent), sha(user_db)
-    database.check_database(user_db)
+    database.check_database(user_db, timeout=10.0)
     database.read_snapshot(user_db, min_matches=30)
     assert database.check_integrity(user_db) == []
     assert listing(user_db.parent) == before and sha(user_db) == digest

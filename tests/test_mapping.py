@@ -123,7 +123,7 @@ def test_continue_incremental_registers_all_images(scene, tmp_path: Path) -> Non
 def test_global_mapping_from_database_focals(scene, tmp_path: Path) -> None:
     db_path, truth, names = scene
     focals = {cam_id: cam.focal_length for cam_id, cam in truth.cameras.items()}
-    dbm.write_focal_lengths(db_path, focals, set_prior=True)
+    dbm.write_focal_lengths(db_path, focals, set_prior=True, timeout=10.0)
     models = mapping.global_mapping(db_path, tmp_path / "images", tmp_path / "global", None, num_threads=1, seed=0)
     assert models
     best = max(models.values(), key=lambda r: r.num_reg_images())
@@ -138,7 +138,7 @@ def test_shared_camera_then_incremental_mapping(tmp_path: Path) -> None:
     db_path, truth = make_scene(tmp_path, seed=3, focal=1500.0)
     names = sorted(im.name for im in truth.images.values())
     before = dbm.read_images(db_path)
-    cam_id = dbm.share_camera(db_path, names, focal=1400.0)
+    cam_id = dbm.share_camera(db_path, names, focal=1400.0, timeout=10.0)
     assert cam_id == before[names[0]].camera_id
     after = dbm.read_images(db_path)
     assert {r.camera_id for r in after.values()} == {cam_id}
@@ -162,5 +162,5 @@ def test_share_camera_rolls_back_on_unknown_name(scene) -> None:
     db_path, truth, names = scene
     before = dbm.read_images(db_path)
     with pytest.raises(dbm.DatabaseError):
-        dbm.share_camera(db_path, [*names, "zzz_missing.png"])
+        dbm.share_camera(db_path, [*names, "zzz_missing.png"], timeout=10.0)
     assert dbm.read_images(db_path) == before
