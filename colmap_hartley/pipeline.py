@@ -36,7 +36,7 @@ from tqdm import tqdm
 from colmap_hartley import files, initial_pair, scenes
 from colmap_hartley.calibrate import focal_fit, pairs
 from colmap_hartley.calibrate import stage as calibrate_stage
-from colmap_hartley.colmap import database, features, mapping, matching
+from colmap_hartley.colmap import database, features, mapping, matching, models, two_view
 from colmap_hartley.colmap.conventions import default_focal
 from colmap_hartley.export import render as export
 from colmap_hartley.options import InitOptions, as_dict
@@ -132,7 +132,7 @@ def prepare_output(output: Path, overwrite: bool) -> None:
                      what="the output marker")
 
 
-def prepare_database(db_path: Path, image_path: Path | None, lock_timeout: float = 30.0) -> Path | None:
+def prepare_database(db_path: Path, image_path: Path | None, *, lock_timeout: float) -> Path | None:
     """Check the database (or that it can be created from `image_path`) and back it up. Returns the
     backup, None for a database that does not exist yet.
 
@@ -280,11 +280,12 @@ def build_seed_model(db_path: Path, snap: database.Snapshot, images: dict[str, d
     shared = (images[seed.name1].camera_id == images[seed.name2].camera_id
               and calib.images[seed.name1].focal is None)
     focal = _seed_focal_of(calib, images_in)
-    rec = mapping.build_two_view_reconstruction(
-        db_path, seed.name1, seed.name2, focal(seed.name1), focal(seed.name2), seed.R, seed.t, seed.points3D,
-        seed.idx1, seed.idx2, refine_focal=len(images) == 2 and (well_conditioned or shared),
+    pair = two_view.TwoViewSeed(seed.name1, seed.name2, focal(seed.name1), focal(seed.name2), seed.R, seed.t,
+                                seed.points3D, seed.idx1, seed.idx2)
+    rec = two_view.build_two_view_reconstruction(
+        db_path, pair, options.mapping, refine_focal=len(images) == 2 and (well_conditioned or shared),
         num_threads=options.num_threads, images=images, keypoints=snap.keypoints, lock_timeout=options.lock_timeout)
-    mapping.write_reconstruction(rec, output / "init")
+    models.write_reconstruction(rec, output / "init")
     return rec
 
 
@@ -320,7 +321,7 @@ def select(db_path: Path, output: Path, result: mapping.MappingResult, options: 
     for d in sel.decisions:
         logger.info("model selection, %s: %s (%s)", d.what, d.choice, d.why)
     result.models[index] = sel.model
-    mapping.write_reconstruction(sel.model, output / "sparse" / str(index))
+    models.write_reconstruction(sel.model, output / "sparse" / str(index))
     return sel
 
 
@@ -409,7 +410,7 @@ def _scene(db_path: Path, image_path: Path | None, folder: Path, snap: database.
                 written = database.read_images(db_path)
                 images = {n: written[n] for n in snap.images}
     with timings.stage("export"):
-        summaries = {i: mapping.model_summary(m) for i, m in result.models.items()}
+        summaries = {i: models.model_summary(m) for i, m in result.models.items()}
         report = build_report(database=db_path, backup=None, output=folder, images=images, lens=lens_result,
                               seed=seed, model_summaries=summaries, options=as_dict(options), selection=chosen)
         if result.best is not None:
@@ -425,7 +426,7 @@ def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bo
     timings = Timings()
     with timings.stage("prepare"):
         check_output(output, overwrite)  # everything that can refuse the run comes before any write
-        backup = prepare_database(db_path, image_path, options.lock_timeout)
+        backup = prepare_database(db_path, image_path, lock_timeout=options.lock_timeout)
         prepare_output(output, overwrite)
     # The renderer starts now and waits: its start overlaps with the stages before the export.
     worker = export.RenderWorker(options.export.width, options.export.height) \

@@ -19,6 +19,7 @@ from colmap_hartley.calibrate.focal_fit import FocalStatus, PairEstimate, PairSt
 from colmap_hartley.calibrate.principal import PrincipalPointPrior
 from colmap_hartley.calibrate.radial import PairDistortion
 from colmap_hartley.calibrate.stage import ImageLens, LensCalibration
+from colmap_hartley.colmap.models import ModelSummary, RegisteredImage
 from colmap_hartley.initial_pair import SeedChoice
 from colmap_hartley.scenes import SceneSplit
 from colmap_hartley.selection.stage import Selection
@@ -50,7 +51,7 @@ class ImageSummary:
     registered: bool
     lens: ImageLens | None = None  # radial distortion before mapping (None: not estimated)
     principal_point: PrincipalPointPrior | None = None  # where focal_init assumes it
-    final: dict | None = None  # after mapping (largest model holding it): pp, k1, camera_id
+    final: RegisteredImage | None = None  # after mapping (largest model holding it)
     pp_decision: dict | None = None  # the selection's verdict on its camera's principal point
 
     def to_json(self) -> dict:
@@ -67,9 +68,9 @@ class ImageSummary:
         if pp is not None:
             out.update({"pp_init": [round(v, 3) for v in pp.centre], "pp_sigma": [round(v, 3) for v in pp.sigma_px],
                         "pp_source": pp.source.value, "pp_status": pp.reason})
-        fin = self.final or {}
-        out.update({"pp_final": None if "pp" not in fin else [round(v, 3) for v in fin["pp"]],
-                    "k1_final": _fin(fin.get("k1"), 5),
+        fin = self.final
+        out.update({"pp_final": None if fin is None else [round(v, 3) for v in fin.pp],
+                    "k1_final": None if fin is None else _fin(fin.k1, 5),
                     "pp_freed": None if self.pp_decision is None else self.pp_decision["free"],
                     "pp_why": None if self.pp_decision is None else self.pp_decision["why"]})
         return out
@@ -254,25 +255,26 @@ def write_json(path: Path, data) -> Path:
 
 
 def build_report(*, database: Path, backup: Path | None, output: Path, images: dict, lens: LensCalibration,
-                 seed: SeedChoice, model_summaries: dict[int, dict], options: dict,
+                 seed: SeedChoice, model_summaries: dict[int, ModelSummary], options: dict,
                  selection: Selection | None = None) -> Report:
     """The report from the stages' results: `images` the database records by name, `lens` the
-    calibration stage's, `model_summaries` `mapping.model_summary` of every model, `selection` the
+    calibration stage's, `model_summaries` `models.model_summary` of every model, `selection` the
     model selection after mapping."""
     calibration = lens.calibration
     pp_verdicts = {c["camera_id"]: c for d in (selection.decisions if selection else [])
                    if d.what == "principal_points" for c in d.stats["per_camera"]}
-    final: dict[str, dict] = {}
-    for i in sorted(model_summaries, key=lambda k: -model_summaries[k]["num_reg_images"]):
-        for name, v in model_summaries[i]["images"].items():
+    final: dict[str, RegisteredImage] = {}
+    for i in sorted(model_summaries, key=lambda k: -model_summaries[k].num_reg_images):
+        for name, v in model_summaries[i].images.items():
             final.setdefault(name, v)
     per_image = {}
     for name, rec in images.items():
         f = calibration.images[name]
-        fin = final.get(name) or {}
+        fin = final.get(name)
         per_image[name] = ImageSummary(rec.camera_id, rec.width, rec.height, f.focal, f.status, f.detail, f.sigma,
-                                       f.sigma_noise, f.num_pairs, fin.get("focal"), bool(fin), lens.lenses.get(name),
-                                       f.principal_point, fin or None, pp_verdicts.get(fin.get("camera_id")))
+                                       f.sigma_noise, f.num_pairs, None if fin is None else fin.focal, fin is not None,
+                                       lens.lenses.get(name), f.principal_point, fin,
+                                       pp_verdicts.get(None if fin is None else fin.camera_id))
     geometry = {(p.name1, p.name2): p for p in lens.geometries}
     distortion = {(d.name1, d.name2): d for d in lens.pairs}
     pair_summaries = []
@@ -280,15 +282,15 @@ def build_report(*, database: Path, backup: Path | None, output: Path, images: d
         g = geometry.get((e.name1, e.name2))
         pair_summaries.append(PairSummary(e, g.fit.rms_sampson_px if g else math.nan,
                                           g.homography_ratio if g else math.nan, distortion.get((e.name1, e.name2))))
-    best = max(model_summaries.values(), key=lambda m: m["num_reg_images"], default=None)
+    best = max(model_summaries.values(), key=lambda m: m.num_reg_images, default=None)
     return Report(
         database=str(database), backup=None if backup is None else str(backup), output=str(output),
         images=per_image, pairs=pair_summaries, camera_sharing=list(calibration.sharing), lens_sharing=lens.notes,
         camera_groups=[g for g in calibration.groups if len(g) > 1], seed=seed,
-        models={str(i): {k: v for k, v in m.items() if k != "images"} for i, m in model_summaries.items()},
-        registered_images=0 if best is None else best["num_reg_images"], num_images=len(images),
-        points3D=0 if best is None else best["num_points3D"],
-        mean_reprojection_error=None if best is None else best["mean_reprojection_error"], options=options,
+        models={str(i): m.totals() for i, m in model_summaries.items()},
+        registered_images=0 if best is None else best.num_reg_images, num_images=len(images),
+        points3D=0 if best is None else best.num_points3D,
+        mean_reprojection_error=None if best is None else best.mean_reprojection_error, options=options,
         selection=selection)
 
 

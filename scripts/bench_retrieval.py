@@ -55,7 +55,8 @@ def main() -> int:
     feats = out / "features.db"
     if not feats.exists():
         _, wall, cpu = timed(lambda: features.extract(feats, args.images, load_options().features,
-                                                      num_threads=args.threads))
+                                                      num_threads=args.threads,
+                                                      lock_timeout=load_options().lock_timeout))
         print(f"features: {wall:.1f} s wall, {cpu:.1f} s CPU")
     retrieval_over = {"strategy": "retrieval"}
     if args.k is not None:
@@ -66,9 +67,9 @@ def main() -> int:
         for p in out.glob(f"{label}.db*"):
             p.unlink()
         shutil.copy(feats, db)
-        options = load_options(overrides={"matching": over}).matching
-        done, wall, cpu = timed(lambda db=db, options=options: matching.match(db, options, num_threads=args.threads,
-                                                                             seed=0))
+        loaded = load_options(overrides={"matching": over})
+        done, wall, cpu = timed(lambda db=db, o=loaded: matching.match(db, o.matching, num_threads=args.threads,
+                                                                       seed=0, lock_timeout=o.lock_timeout))
         graph = database.read_pair_graph(db)
         rows[label] = {"wall": wall, "cpu": cpu, "matched": len(graph), "verified": sum(n >= 15 for *_, n, _ in graph),
                        "vocabulary_s": None if done.vocabulary is None else done.vocabulary.seconds}

@@ -82,8 +82,9 @@ def real_pairs(set_dir: Path, few: bool, work: Path):
     db = work / f"{set_dir.name}.db"
     # few: the settings of a two-image folder, for every image
     opts = load_options(overrides={"features": {"few_images": 10**6}} if few else None)
-    features.extract(db, set_dir / "images", opts.features, num_threads=opts.num_threads)
-    matching.match(db, opts.matching, num_threads=opts.num_threads, seed=opts.seed)
+    features.extract(db, set_dir / "images", opts.features, num_threads=opts.num_threads,
+                     lock_timeout=opts.lock_timeout)
+    matching.match(db, opts.matching, num_threads=opts.num_threads, seed=opts.seed, lock_timeout=opts.lock_timeout)
     images = database.read_images(db)
     keypoints = database.read_keypoints(db, list(images))
     for pm in database.read_verified_pairs(db, min_inliers=30):

@@ -39,8 +39,8 @@ def main() -> int:
         opts = load_options(overrides={"export": {"render": False}})
         db = work / "db.db"
         features.extract(db, args.set / "images", opts.features, num_threads=opts.num_threads,
-                         image_names=args.pair)
-        matching.match(db, opts.matching, num_threads=opts.num_threads, seed=opts.seed)
+                         image_names=args.pair, lock_timeout=opts.lock_timeout)
+        matching.match(db, opts.matching, num_threads=opts.num_threads, seed=opts.seed, lock_timeout=opts.lock_timeout)
         report = pipeline.init(db, output=work / "out", options=opts, progress=False)
         rec = pycolmap.Reconstruction(str(work / "out" / "sparse" / "0"))
         behind = []

@@ -59,6 +59,7 @@ from colmap_hartley import pipeline  # noqa: E402
 from colmap_hartley.calibrate.focal_fit import FocalStatus  # noqa: E402
 from colmap_hartley.colmap import database, features, mapping, matching  # noqa: E402
 from colmap_hartley.colmap.conventions import default_focal  # noqa: E402
+from colmap_hartley.colmap.models import read_model  # noqa: E402
 from colmap_hartley.options import as_dict, load_options  # noqa: E402
 from colmap_hartley.statuses import describe  # noqa: E402
 
@@ -224,11 +225,11 @@ def build_shared_db(s: ImageSet, work: Path, reuse: bool, feature_overrides: dic
     # alone. On this machine one thread was not slower (lund: 10 s either way).
     # The whole set's settings serve its subsets too (one extraction for all methods), so pairs and
     # triples here have fewer keypoints than `init` would extract for a folder of two or three.
-    skipped = features.extract(db, s.image_dir, fo, num_threads=EXTRACTION_THREADS).skipped
+    skipped = features.extract(db, s.image_dir, fo, num_threads=EXTRACTION_THREADS, lock_timeout=LOCK_TIMEOUT).skipped
     t1 = time.perf_counter()
     if skipped:
         logger.warning("%s: skipped images %s", s.name, skipped)
-    matching.match(db, mo, num_threads=NUM_THREADS, seed=SEED)
+    matching.match(db, mo, num_threads=NUM_THREADS, seed=SEED, lock_timeout=LOCK_TIMEOUT)
     t2 = time.perf_counter()
     timings = {"features": round(t1 - t0, 2), "matching": round(t2 - t1, 2)}
     meta.write_text(json.dumps({"key": key, "timings_s": timings}))
@@ -250,7 +251,8 @@ def _incremental(db: Path, image_dir: Path, out: Path) -> dict:
 
 
 def _global(db: Path, image_dir: Path, out: Path) -> dict:
-    return mapping.global_mapping(db, image_dir, out, None, num_threads=NUM_THREADS, seed=SEED)
+    return mapping.global_mapping(db, image_dir, out, None, num_threads=NUM_THREADS, seed=SEED,
+                                  lock_timeout=LOCK_TIMEOUT)
 
 
 def _vgc(db: Path) -> bool:
@@ -299,7 +301,7 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
             if sparse.is_dir():
                 for d in sorted(sparse.iterdir()):
                     if d.is_dir() and d.name.isdigit() and (d / "images.bin").exists():
-                        res["models"][int(d.name)] = mapping.read_model(d)
+                        res["models"][int(d.name)] = read_model(d)
         elif method == "colmap_default":
             res["focal_before"] = db_focals(db)
             t = time.perf_counter()

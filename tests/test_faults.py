@@ -30,7 +30,7 @@ import pytest
 from conftest import REPO
 
 from colmap_hartley import files
-from colmap_hartley.colmap import database, mapping, matching
+from colmap_hartley.colmap import database, matching, models
 from colmap_hartley.options import load_options
 
 # The demo's six views under names as cameras, phones and people give them, in the same name order
@@ -392,7 +392,7 @@ def test_model_writes_are_checked_and_whole_or_absent(tmp_path):
         import pycolmap
         from pathlib import Path
         from colmap_hartley import files
-        from colmap_hartley.colmap import mapping
+        from colmap_hartley.colmap import models
         pycolmap.set_random_seed(0)
         rec = pycolmap.synthesize_dataset(pycolmap.SyntheticDatasetOptions(num_rigs=4, num_points3D=3000))
         plain = Path({str(out)!r}) / "plain"
@@ -403,7 +403,7 @@ def test_model_writes_are_checked_and_whole_or_absent(tmp_path):
             if not early:
                 files.check_room = lambda *a, **k: None
             try:
-                mapping.write_reconstruction(rec, Path({str(out)!r}) / "sparse" / "0")
+                models.write_reconstruction(rec, Path({str(out)!r}) / "sparse" / "0")
             except files.WriteFailed as e:
                 print(e)""", fsize=64 * 1024)
     largest, early, late = r.stdout.splitlines()[-3:]
@@ -412,7 +412,7 @@ def test_model_writes_are_checked_and_whole_or_absent(tmp_path):
     assert early.startswith(f"could not write the model {target}: a file of "), early
     assert late.startswith(f"could not write the model {target}: COLMAP wrote incomplete files ("), late
     assert "65536 of " in late and "file size limit (65536 bytes)" in late
-    assert sorted(listing(out)) == sorted(f"plain/{n}" for n in mapping.model_file_sizes(pycolmap.Reconstruction()))
+    assert sorted(listing(out)) == sorted(f"plain/{n}" for n in models.model_file_sizes(pycolmap.Reconstruction()))
 
 
 def test_model_file_sizes_are_exact(tmp_path):
@@ -422,8 +422,8 @@ def test_model_file_sizes_are_exact(tmp_path):
             num_rigs=2, num_cameras_per_rig=2, num_frames_per_rig=2, num_points3D=300))
         for image, name in zip(sorted(rec.images.values(), key=lambda im: im.image_id), names or []):
             image.name = name
-        path = mapping.write_reconstruction(rec, tmp_path / str(k))
-        sizes = mapping.model_file_sizes(rec)
+        path = models.write_reconstruction(rec, tmp_path / str(k))
+        sizes = models.model_file_sizes(rec)
         assert sizes == {n: (path / n).stat().st_size for n in sizes}
         assert sorted(im.name for im in pycolmap.Reconstruction(str(path)).images.values()) == \
             sorted(im.name for im in rec.images.values())
@@ -582,7 +582,8 @@ def unmatched(plain_run, tmp_path) -> Path:
 def test_matching_reports_progress_from_one_colmap_call(unmatched):
     seen = []
     options = load_options().matching
-    matching.match(unmatched, options, num_threads=1, seed=0, on_progress=lambda n, total: seen.append((n, total)))
+    matching.match(unmatched, options, num_threads=1, seed=0, lock_timeout=30.0,
+                   on_progress=lambda n, total: seen.append((n, total)))
     counts = [n for n, _ in seen]
     assert counts == sorted(counts) and counts[-1] == 15 and {t for _, t in seen} == {15}
     assert len(set(counts)) >= 2  # the count moved while COLMAP worked
@@ -596,7 +597,7 @@ def test_ctrl_c_stops_matching_and_the_database_stays_sound(unmatched):
         from colmap_hartley.options import load_options
         print("start", flush=True)
         try:
-            matching.match({str(unmatched)!r}, load_options().matching, num_threads=1, seed=0,
+            matching.match({str(unmatched)!r}, load_options().matching, num_threads=1, seed=0, lock_timeout=30.0,
                            on_progress=lambda n, t: None)
             print("finished")
         except KeyboardInterrupt:

@@ -10,7 +10,8 @@ import pytest
 from conftest import make_scene
 
 from colmap_hartley.colmap import database as dbm
-from colmap_hartley.colmap import mapping
+from colmap_hartley.colmap import mapping, two_view
+from colmap_hartley.colmap.models import write_reconstruction
 
 
 def two_view_input(truth: pycolmap.Reconstruction, name1: str, name2: str):
@@ -37,6 +38,12 @@ def scene(tmp_path: Path):
     return db_path, truth, names
 
 
+def build_two_view(db_path: Path, *seed, refine_focal: bool = True) -> pycolmap.Reconstruction:
+    """The two-view model of `seed` (the fields of `two_view.TwoViewSeed`) with the default options."""
+    return two_view.build_two_view_reconstruction(db_path, two_view.TwoViewSeed(*seed), mapping.MappingOptions(),
+                                                  refine_focal=refine_focal, num_threads=1, lock_timeout=30.0)
+
+
 def true_focal(truth: pycolmap.Reconstruction, name: str) -> float:
     return truth.cameras[truth.find_image_with_name(name).camera_id].focal_length
 
@@ -46,7 +53,7 @@ def test_two_view_ba_recovers_perturbed_focals(scene) -> None:
     n1, n2 = names[0], names[1]
     R, t, pts, idx1, idx2 = two_view_input(truth, n1, n2)
     f1, f2 = true_focal(truth, n1), true_focal(truth, n2)
-    rec = mapping.build_two_view_reconstruction(db_path, n1, n2, 1.05 * f1, 0.95 * f2, R, t, pts, idx1, idx2)
+    rec = build_two_view(db_path, n1, n2, 1.05 * f1, 0.95 * f2, R, t, pts, idx1, idx2)
 
     recs = dbm.read_images(db_path)
     im1, im2 = rec.find_image_with_name(n1), rec.find_image_with_name(n2)
@@ -75,8 +82,7 @@ def test_two_view_without_focal_refinement_keeps_focals(scene) -> None:
     n1, n2 = names[1], names[3]
     R, t, pts, idx1, idx2 = two_view_input(truth, n1, n2)
     f1, f2 = 1.05 * true_focal(truth, n1), 0.95 * true_focal(truth, n2)
-    rec = mapping.build_two_view_reconstruction(db_path, n1, n2, f1, f2, R, t, pts, idx1, idx2,
-                                                refine_focal=False)
+    rec = build_two_view(db_path, n1, n2, f1, f2, R, t, pts, idx1, idx2, refine_focal=False)
     assert rec.cameras[rec.find_image_with_name(n1).camera_id].focal_length == f1
     assert rec.cameras[rec.find_image_with_name(n2).camera_id].focal_length == f2
 
@@ -85,26 +91,25 @@ def test_two_view_rejects_bad_input(scene) -> None:
     db_path, truth, names = scene
     R, t, pts, idx1, idx2 = two_view_input(truth, names[0], names[1])
     with pytest.raises(ValueError, match="rotation"):
-        mapping.build_two_view_reconstruction(db_path, names[0], names[1], 1e3, 1e3, 2 * R, t, pts, idx1, idx2)
+        build_two_view(db_path, names[0], names[1], 1e3, 1e3, 2 * R, t, pts, idx1, idx2)
     with pytest.raises(ValueError, match="out of range"):
-        mapping.build_two_view_reconstruction(db_path, names[0], names[1], 1e3, 1e3, R, t, pts, idx1 + 10_000, idx2)
+        build_two_view(db_path, names[0], names[1], 1e3, 1e3, R, t, pts, idx1 + 10_000, idx2)
     with pytest.raises(dbm.DatabaseError):
-        mapping.build_two_view_reconstruction(db_path, names[0], "missing.png", 1e3, 1e3, R, t, pts, idx1, idx2)
+        build_two_view(db_path, names[0], "missing.png", 1e3, 1e3, R, t, pts, idx1, idx2)
 
 
 def test_continue_incremental_registers_all_images(scene, tmp_path: Path) -> None:
     db_path, truth, names = scene
     n1, n2 = names[0], names[1]
     R, t, pts, idx1, idx2 = two_view_input(truth, n1, n2)
-    rec = mapping.build_two_view_reconstruction(db_path, n1, n2, true_focal(truth, n1), true_focal(truth, n2),
-                                                R, t, pts, idx1, idx2)
-    init = mapping.write_reconstruction(rec, tmp_path / "init")
+    rec = build_two_view(db_path, n1, n2, true_focal(truth, n1), true_focal(truth, n2), R, t, pts, idx1, idx2)
+    init = write_reconstruction(rec, tmp_path / "init")
     registered: list[int] = []
     options = mapping.incremental_options(mapping.MappingOptions(min_model_size=3, abs_pose_min_num_inliers=15),
                                           num_threads=1, seed=0)
     models = mapping.continue_incremental(
         db_path, tmp_path / "images", init, tmp_path / "sparse", options,
-        on_image_registered=lambda: registered.append(1),
+        on_image_registered=lambda: registered.append(1), lock_timeout=30.0,
     )
     assert set(models) == {0}
     model = models[0]
@@ -117,14 +122,16 @@ def test_continue_incremental_registers_all_images(scene, tmp_path: Path) -> Non
         assert model.cameras[image.camera_id].focal_length == pytest.approx(
             truth.cameras[image.camera_id].focal_length, rel=1e-3)
     with pytest.raises(mapping.MappingError, match="not empty"):
-        mapping.continue_incremental(db_path, tmp_path / "images", init, tmp_path / "sparse", options)
+        mapping.continue_incremental(db_path, tmp_path / "images", init, tmp_path / "sparse", options,
+                                     lock_timeout=30.0)
 
 
 def test_global_mapping_from_database_focals(scene, tmp_path: Path) -> None:
     db_path, truth, names = scene
     focals = {cam_id: cam.focal_length for cam_id, cam in truth.cameras.items()}
     dbm.write_focal_lengths(db_path, focals, set_prior=True, timeout=10.0)
-    models = mapping.global_mapping(db_path, tmp_path / "images", tmp_path / "global", None, num_threads=1, seed=0)
+    models = mapping.global_mapping(db_path, tmp_path / "images", tmp_path / "global", None, num_threads=1, seed=0,
+                                    lock_timeout=30.0)
     assert models
     best = max(models.values(), key=lambda r: r.num_reg_images())
     assert best.num_reg_images() == len(names)
@@ -147,13 +154,14 @@ def test_shared_camera_then_incremental_mapping(tmp_path: Path) -> None:
         assert db.num_cameras() == 1 and db.num_rigs() == 1 and db.num_frames() == len(names)
         assert all(f.rig_id == db.read_all_rigs()[0].rig_id for f in db.read_all_frames())
     R, t, pts, idx1, idx2 = two_view_input(truth, names[0], names[1])
-    rec = mapping.build_two_view_reconstruction(db_path, names[0], names[1], 1400.0, 1400.0, R, t, pts, idx1, idx2)
+    rec = build_two_view(db_path, names[0], names[1], 1400.0, 1400.0, R, t, pts, idx1, idx2)
     assert rec.num_cameras() == 1
     assert rec.cameras[cam_id].focal_length == pytest.approx(1500.0, rel=5e-3)
-    init = mapping.write_reconstruction(rec, tmp_path / "init")
+    init = write_reconstruction(rec, tmp_path / "init")
     options = mapping.incremental_options(mapping.MappingOptions(min_model_size=3, abs_pose_min_num_inliers=30),
                                           num_threads=1, seed=0)
-    models = mapping.continue_incremental(db_path, tmp_path / "images", init, tmp_path / "sparse", options)
+    models = mapping.continue_incremental(db_path, tmp_path / "images", init, tmp_path / "sparse", options,
+                                          lock_timeout=30.0)
     assert models[0].num_reg_images() == len(names) and models[0].num_cameras() == 1
     assert models[0].cameras[cam_id].focal_length == pytest.approx(1500.0, rel=1e-3)
 

@@ -197,7 +197,7 @@ def test_folder_of_two_sizes_extracts_each_as_it_needs(tmp_path, demo_scene):
             im = cv2.resize(im, None, fx=1400 / max(im.shape[:2]), fy=1400 / max(im.shape[:2]))
         cv2.imwrite(str(folder / name), im)
     fo = load_options().features
-    result = features.extract(tmp_path / "db.db", folder, fo, num_threads=1)
+    result = features.extract(tmp_path / "db.db", folder, fo, num_threads=1, lock_timeout=30.0)
     assert result.settings == {(-1, fo.max_num_features): names[0::2], (0, fo.max_num_features): names[1::2]}
     assert result.extracted == names
 

@@ -33,8 +33,8 @@ def matched(tmp_path_factory):
             path = dataset(name)
             db = tmp_path_factory.mktemp(name) / "database.db"
             opts = load_options()
-            features.extract(db, path / "images", opts.features, num_threads=2)
-            matching.match(db, opts.matching, num_threads=2, seed=0)
+            features.extract(db, path / "images", opts.features, num_threads=2, lock_timeout=opts.lock_timeout)
+            matching.match(db, opts.matching, num_threads=2, seed=0, lock_timeout=opts.lock_timeout)
             cache[name] = (path, db)
         return cache[name]
 

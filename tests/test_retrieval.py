@@ -74,7 +74,7 @@ def two_rooms(tmp_path_factory):
             shutil.copy(scene.image_dir / name, images / dst)
             room[dst] = label
     db = root / "data base.db"
-    features.extract(db, images, load_options().features, num_threads=2)
+    features.extract(db, images, load_options().features, num_threads=2, lock_timeout=30.0)
     return db, images, room
 
 
@@ -135,13 +135,13 @@ def test_matching_by_retrieval_pairs_within_rooms(two_rooms, tmp_path):
     shutil.copy(src, db)
     options = load_options(overrides={"matching": {"strategy": "retrieval", "retrieval": {
         "num_words": 256, "num_neighbors": 3, "max_num_features": 100_000}}}).matching
-    done = matching.match(db, options, num_threads=2, seed=0)
+    done = matching.match(db, options, num_threads=2, seed=0, lock_timeout=30.0)
     assert done.strategy is matching.Strategy.RETRIEVAL and done.vocabulary is not None
     graph = database.read_pair_graph(db)
     # each image met at most its 3 neighbours and was met by others: far fewer than 45 pairs
     assert 0 < len(graph) <= 10 * 3
     assert all(room[a] == room[b] for a, b, n, _ in graph if n >= 15)
-    again = matching.match(db, options, num_threads=2, seed=0)
+    again = matching.match(db, options, num_threads=2, seed=0, lock_timeout=30.0)
     assert again.vocabulary.reused and database.read_pair_graph(db) == graph
 
 

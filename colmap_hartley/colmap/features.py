@@ -185,7 +185,7 @@ def extract(
     num_threads: int,
     image_names: Iterable[str] | None = None,
     on_progress: Callable[[int, int], None] | None = None,
-    lock_timeout: float = 30.0,
+    lock_timeout: float,
 ) -> Extraction:
     """Import missing images and extract SIFT (CPU) for images that have no keypoints yet.
 

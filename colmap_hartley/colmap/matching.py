@@ -85,7 +85,7 @@ def match(
     num_threads: int,
     seed: int,
     on_progress: Callable[[int, int | None], None] | None = None,
-    lock_timeout: float = 30.0,
+    lock_timeout: float,
 ) -> Matched:
     """Match and geometrically verify the pairs that have no matches yet; return what was done.
 
