@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import sqlite3
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import pycolmap
 import pytest
 
 from colmap_hartley.colmap import database as dbm
-from colmap_hartley.colmap.database import DatabaseError
+from colmap_hartley.colmap.database import DatabaseError, backup, errors, integrity, locks, read, records, schema
 from colmap_hartley.colmap.database import write as dbw
 
 
@@ -367,3 +368,19 @@ def test_split_camera_undoes_share_camera(tmp_path: Path) -> None:
     assert _integrity(path) == "ok"
     with pytest.raises(DatabaseError, match="do not share"):
         dbm.split_camera(path, names, timeout=10.0)
+
+
+@pytest.mark.parametrize("function", [dbm.check_database, dbm.write_focal_lengths, dbm.share_camera,
+                                      dbm.split_camera, dbm.write_calibration])
+def test_timeout_comes_from_the_caller(function) -> None:
+    """No default: the one default is `InitOptions.lock_timeout`."""
+    parameter = inspect.signature(function).parameters["timeout"]
+    assert parameter.kind is inspect.Parameter.KEYWORD_ONLY and parameter.default is inspect.Parameter.empty
+
+
+def test_the_package_exports_the_public_names_of_its_modules() -> None:
+    for module in (backup, errors, integrity, locks, read, records, schema, dbw):
+        for name in module.__all__:
+            assert getattr(dbm, name) is getattr(module, name), (module.__name__, name)
+            assert name in dbm.__all__
+    assert sorted(dbm.__all__) == sorted(set(dbm.__all__))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,7 @@ from conftest import make_scene
 
 from colmap_hartley.colmap import database as dbm
 from colmap_hartley.colmap import mapping, two_view
-from colmap_hartley.colmap.models import write_reconstruction
+from colmap_hartley.colmap.models import ModelSummary, RegisteredImage, model_summary, write_reconstruction
 
 
 def two_view_input(truth: pycolmap.Reconstruction, name1: str, name2: str):
@@ -172,3 +173,43 @@ def test_share_camera_rolls_back_on_unknown_name(scene) -> None:
     with pytest.raises(dbm.DatabaseError):
         dbm.share_camera(db_path, [*names, "zzz_missing.png"], timeout=10.0)
     assert dbm.read_images(db_path) == before
+
+
+def test_two_view_point_filter_uses_the_options(scene) -> None:
+    db_path, truth, names = scene
+    seed = (names[0], names[1], *(true_focal(truth, n) for n in names[:2]), *two_view_input(truth, names[0], names[1]))
+    kept = build_two_view(db_path, *seed)
+    strict = two_view.build_two_view_reconstruction(
+        db_path, two_view.TwoViewSeed(*seed), mapping.MappingOptions(two_view_max_point_error=1e-12),
+        refine_focal=True, num_threads=1, lock_timeout=30.0)
+    assert kept.num_points3D() == len(seed[6])
+    assert strict.num_points3D() < kept.num_points3D()
+    assert all(p.error <= 1e-12 for p in strict.points3D.values())
+
+
+def test_model_summary_is_typed_and_its_totals_are_the_report_entry(scene) -> None:
+    db_path, truth, names = scene
+    R, t, pts, idx1, idx2 = two_view_input(truth, names[0], names[1])
+    rec = build_two_view(db_path, names[0], names[1], 1400.0, 1300.0, R, t, pts, idx1, idx2)
+    summary = model_summary(rec)
+    assert isinstance(summary, ModelSummary)
+    assert (summary.num_reg_images, summary.num_points3D) == (2, rec.num_points3D())
+    assert summary.mean_reprojection_error == pytest.approx(rec.compute_mean_reprojection_error())
+    assert list(summary.totals()) == ["num_reg_images", "num_points3D", "mean_reprojection_error"]
+    assert summary.totals()["num_reg_images"] == 2
+    assert sorted(summary.images) == names[:2]
+    for name, image in summary.images.items():
+        cam = rec.cameras[rec.find_image_with_name(name).camera_id]
+        assert isinstance(image, RegisteredImage)
+        assert image.camera_id == cam.camera_id and image.focal == cam.focal_length
+        assert image.pp == (cam.principal_point_x, cam.principal_point_y) and image.k1 == cam.params[3]
+    assert model_summary(pycolmap.Reconstruction()).mean_reprojection_error is None
+
+
+@pytest.mark.parametrize("function", [mapping.continue_incremental, mapping.incremental_from_scratch,
+                                      mapping.global_mapping, mapping.run_mapping,
+                                      two_view.build_two_view_reconstruction])
+def test_lock_timeout_comes_from_the_caller(function) -> None:
+    """No default: the one default is `InitOptions.lock_timeout`."""
+    parameter = inspect.signature(function).parameters["lock_timeout"]
+    assert parameter.kind is inspect.Parameter.KEYWORD_ONLY and parameter.default is inspect.Parameter.empty

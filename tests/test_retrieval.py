@@ -6,6 +6,7 @@ each), under names with spaces in a folder with a space, in one database with a 
 
 from __future__ import annotations
 
+import inspect
 import json
 import shutil
 from pathlib import Path
@@ -29,6 +30,13 @@ def test_auto_num_words_is_a_clipped_power_of_two():
     for n in (5_000, 70_000, 300_000):
         w = retrieval.auto_num_words(n)
         assert w & (w - 1) == 0 and (n / w >= 64 or w == 256)
+
+
+@pytest.mark.parametrize("function", [features.extract, matching.match])
+def test_lock_timeout_comes_from_the_caller(function):
+    """No default: the one default is `InitOptions.lock_timeout`."""
+    parameter = inspect.signature(function).parameters["lock_timeout"]
+    assert parameter.kind is inspect.Parameter.KEYWORD_ONLY and parameter.default is inspect.Parameter.empty
 
 
 def test_top_scale_indices_choose_as_colmap_does():

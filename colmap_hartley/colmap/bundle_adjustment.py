@@ -9,8 +9,7 @@ import pycolmap
 
 __all__ = ["BA_MIN_RESIDUALS_FOR_THREADS", "BundleSettings", "Loss", "bundle_adjuster"]
 
-# From this many residuals a solve uses its threads (COLMAP: 50000); on 2 cores two threads took
-# 0.77-0.85 of one thread's time from 13k on, 1.2x below 5k (docs/measurements.md, "Seed and mapping").
+# From this many residuals a solve uses its threads (COLMAP: 50000; docs/measurements.md, "Seed and mapping").
 BA_MIN_RESIDUALS_FOR_THREADS = 10_000
 
 

@@ -8,9 +8,9 @@ Verified against pycolmap 4.2.1 on this project's machines (2 cores, no GPU):
   missing.
 * An unreadable file (not an image) is skipped by COLMAP with a glog warning
   (``BITMAP_ERROR``) and never enters the database. A TRUNCATED JPEG, however, is decoded
-  partially and imported with a handful of keypoints from the grey remainder: a 5 kB head of a
-  1536x1024 JPEG gave 75 keypoints. :func:`extract` therefore checks every JPEG for its
-  end-of-image marker first and skips truncated ones with a logged warning.
+  partially and imported with a handful of keypoints from the grey remainder ("SIFT" in
+  docs/measurements.md). :func:`extract` therefore checks every JPEG for its end-of-image marker
+  first and skips truncated ones with a logged warning.
 * ``CameraMode.SINGLE`` refuses images whose size differs from the first one
   (``CAMERA_SINGLE_DIM_ERROR``, image skipped); a later SINGLE run would create a second camera
   unless ``ImageReaderOptions.existing_camera_id`` is set, which is done here.
@@ -67,18 +67,13 @@ class FeatureOptions:
 
     camera_mode: CameraMode = CameraMode.PER_IMAGE
     camera_model: str = "SIMPLE_RADIAL"
-    # COLMAP's default (-1) upsamples the image first: ~4x slower for ~2.6x the keypoints, which a
-    # pair's F does not need on large images, but small ones do (docs/measurements.md, "SIFT").
-    # "auto": per image, -1 when its longer side is at most `upsample_max_side`, else 0.
+    # "auto": COLMAP's -1 (upsampled, ~4x slower) up to `upsample_max_side`, else 0 (docs/measurements.md, "SIFT").
     first_octave: int | Literal["auto"] = "auto"
     upsample_max_side: int = 1200
-    # With "auto", a collection of at most `few_images` images is upsampled and keeps up to
-    # `few_images_max_num_features` keypoints whatever its size: with two views every match counts,
-    # and extraction is cheap. 0 turns this off.
+    # "auto" with at most `few_images` images (0: never): -1 and the larger cap, as every match of two views counts.
     few_images: int = 3
     few_images_max_num_features: int = 16384
-    # The cap bounds matching (quadratic in the count); at first octave 0 a 1536x1024 image gives
-    # ~4.7k keypoints, under it.
+    # The cap bounds matching (quadratic in the count); large images at first octave 0 stay near it ("SIFT").
     max_num_features: int = 4096
     max_image_size: int = 3200
 
@@ -240,9 +235,7 @@ def _extract_missing(db_path: Path, image_path: Path, options: FeatureOptions, g
         return database.call_colmap(call, db_path, timeout=lock_timeout)
 
     mode = _PYCOLMAP_CAMERA_MODES[options.camera_mode]
-    # Import first, in name order, so that image ids do not depend on which extraction thread
-    # finished first (they did: results changed from run to run with two threads). The import also
-    # gives every image's size, which decides its SIFT settings.
+    # Imported first, in name order: image ids independent of the extraction threads, and each image's size known.
     new = [n for n in todo if n not in in_db]
     if new:
         reader = _reader_options(options, set(in_db.values()))

@@ -73,13 +73,11 @@ class MappingOptions:
     min_model_size: int = 3
     refine_focal_length: bool = True
     multiple_models: bool = True
-    # Degrees; more than `retry_unregistered` of the images left out: again at `relaxed_tri_angle` (forward
-    # motion sees its points at fractions of a degree), then from COLMAP's own seed; the most complete wins.
+    # Degrees; over `retry_unregistered` left out: again at `relaxed_tri_angle` (forward motion), then COLMAP's seed.
     min_tri_angle: float = 1.5
     relaxed_tri_angle: float = 0.5
     retry_unregistered: float = 0.0
-    # The two-view model's bundle adjustment: its iterations, and the reprojection error (px) beyond which
-    # its points are removed (COLMAP's mapper filters its own points; a model used as it is must too).
+    # The two-view model's bundle adjustment: its iterations, and the error (px) beyond which its points go.
     two_view_max_num_iterations: int = 100
     two_view_max_point_error: float = 4.0
 
@@ -171,8 +169,7 @@ def continue_incremental(
                 shutil.rmtree(child)
     out.mkdir(parents=True, exist_ok=True)
     _seed_everything(options.random_seed)
-    # Continuing from input_path, COLMAP writes only model 0, straight into its output path
-    # (no sub-folders); the other models are written here.
+    # Continuing from input_path, COLMAP writes only model 0, into output_path itself: the others are written here.
     models = call_colmap(lambda: pycolmap.incremental_mapping(
         str(db_path),
         str(image_path),

@@ -44,8 +44,7 @@ class MatchingOptions:
     sequential_overlap: int = 10
     vocab_tree_path: str = ""
     retrieval: RetrievalOptions = field(default_factory=RetrievalOptions)
-    # COLMAP's defaults for matching and verification (verification with 4 px: our own robust F,
-    # for the focal lengths, uses the tighter `fundamental.max_error`).
+    # COLMAP's defaults (its 4 px verification; our own F for the focal lengths uses `fundamental.max_error`).
     max_num_matches: int = 32768
     verification_min_inliers: int = 15
     verification_max_error: float = 4.0

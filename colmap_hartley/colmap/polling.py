@@ -1,11 +1,11 @@
 """One long COLMAP call in a worker thread, its progress counted in the database while it runs.
 
 pycolmap's extractor and matchers report no progress, and splitting the work into several calls
-costs: batches of 4 images made the extraction of 11 images 15 % slower (each call waits for its
-slowest image), and text pair lists (``match_image_pairs``) are split on spaces by COLMAP, so that a
-name like "Bild Nr 3.jpg" never matched. So ONE call runs in a worker thread (pycolmap releases the
-GIL) while this thread counts what is done every quarter second through a ``pycolmap.Database``
-opened before the worker starts: pycolmap links its own SQLite, and a reader through Python's
+costs: each call waits for its slowest image (docs/measurements.md, "Matching"), and text pair lists
+(``match_image_pairs``) are split on spaces by COLMAP, so that a name like "Bild Nr 3.jpg" never
+matched. So ONE call runs in a worker thread (pycolmap releases the GIL) while this thread counts
+what is done every quarter second through a ``pycolmap.Database`` opened before the worker starts:
+pycolmap links its own SQLite, and a reader through Python's
 ``sqlite3`` in the same process made COLMAP's writer fail ("database is locked") and abort.
 Ctrl-C cancels the call through ``pycolmap.CancellationToken`` (COLMAP checks it between images,
 or between blocks of 50 images when matching); after ``stop_grace`` seconds the worker is left to

@@ -19,7 +19,7 @@ controllers/pairing.cc):
   matched are skipped, so the pairs matched are the union of everyone's top k.
 * COLMAP's build defaults (65536 words, 100 iterations, 3 rounds) are for a generic tree trained once
   on millions of images; here they would take hours. The defaults below were measured on mixed66
-  (docs/measurements.md, "Retrieval").
+  (docs/measurements.md, "Retrieval and scenes").
 """
 
 from __future__ import annotations
@@ -52,22 +52,16 @@ BUILD_VERSION = 1
 class RetrievalOptions:
     """The vocabulary built from the collection, and how images are retrieved with it."""
 
-    # k: images each image is matched with. Strong pairs (>= 100 inliers) were all found from k = 10 on
-    # mixed66; k = 15 also finds most weak ones (the long-range pairs of a walk), at 0.35x the
-    # time of exhaustive matching there.
-    num_neighbors: int = 15
-    # Visual words; "auto": indexed descriptors / `descriptors_per_word` as a power of two in
-    # [256, 4096] (fewer samples per word train poor words, more words bought nothing measured).
+    num_neighbors: int = 15  # images each image is matched with: the strong pairs and most weak ones
+    # Visual words; "auto": indexed descriptors / `descriptors_per_word` as a power of two in [256, 4096].
     num_words: int | Literal["auto"] = "auto"
     descriptors_per_word: int = 64  # training sample per word (faiss: >= 39 useful, 256 used at most)
-    # k-means iterations and restarts: retrieval needs a partition of descriptor space, not a
-    # converged one (1, 3 and 10 iterations within 0.02 in recall); the cost is linear in both.
+    # k-means iterations and restarts: retrieval needs a partition of descriptor space, not a converged one.
     num_iterations: int = 3
     num_rounds: int = 1
     num_nearest_words: int = 5  # query-side multiple assignment (COLMAP's 5; 1 and 10 were worse)
     num_checks: int = 64  # faiss nprobe: with <= 4096 words, half or more of the 2 sqrt(W) cells
-    # Train, index and query on each image's largest-scale features only: the ones that repeat
-    # across zoom and resolution (top-5 precision 0.87 -> 0.99, retrieval CPU 14 -> 2 s on mixed66).
+    # Train, index and query on each image's largest-scale features only: the ones that repeat across zoom.
     max_num_features: int = 1024
     # Where the vocabulary is written and reused; "" = next to the database (<db>.vocab.bin).
     vocabulary_path: str = ""
@@ -106,7 +100,7 @@ def auto_num_words(num_descriptors: int, descriptors_per_word: int = 64, *, min_
                    max_words: int = 4096) -> int:
     """Visual words for ``num_descriptors`` indexed descriptors: the largest power of two trainable with
     ``descriptors_per_word`` samples each, within [min_words, max_words]. The upper clip bounds k-means
-    (quadratic in the words at a fixed sample per word: 4096 words cost about 23 s CPU here)."""
+    (quadratic in the words at a fixed sample per word)."""
     per_word = max(1, num_descriptors // max(1, descriptors_per_word))
     return int(min(max_words, max(min_words, 2 ** int(np.floor(np.log2(per_word))))))
 
@@ -195,8 +189,7 @@ def _build(db: pycolmap.Database, vocab: Path, options: RetrievalOptions, num_wo
                                                   num_iterations=options.num_iterations,
                                                   num_rounds=options.num_rounds, num_threads=num_threads),
                 pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, sample))
-    # Written under a temporary name and renamed: an interrupted build leaves no file a later run
-    # would take for a vocabulary.
+    # Written under a temporary name and renamed: an interrupted build leaves no file taken for a vocabulary.
     tmp = files.temp_name(vocab)
     try:
         index.write(str(tmp))
@@ -254,10 +247,7 @@ def pairing_options(vocabulary_path: str | os.PathLike[str], options: RetrievalO
     po.num_checks = options.num_checks
     po.max_num_features = options.max_num_features
     po.num_images_after_verification = 0  # spatial re-ranking: +0.06 recall for 3.5x the retrieval time
-    # One thread: with two, pycolmap 4.2.1 ranks differently from run to run (ties met in another order;
-    # 4 of 10 images changed their 3 nearest on a rerun), so a rerun matched other pairs. The query is a
-    # small part of matching (mixed66: 2 s of 39).
-    po.num_threads = 1
+    po.num_threads = 1  # with two, pycolmap 4.2.1 ranks ties differently from run to run ("Retrieval and scenes")
     return po
 
 

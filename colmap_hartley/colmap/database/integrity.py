@@ -43,6 +43,17 @@ def _blob_problems(conn: sqlite3.Connection) -> Iterator[str]:
     blobs (quick_check misses a zeroed LAST page of an overflow chain): non-finite or far-off keypoints,
     keypoints of zero size, all-zero descriptors, repeated matches. Lenient about positions: imported
     or synthetic keypoints may lie a little outside their image."""
+    image_size: dict[int, tuple[float, float]] = {}
+    num_keypoints: dict[int, int] = {}
+    yield from _camera_problems(conn, image_size)
+    yield from _keypoint_problems(conn, image_size, num_keypoints)
+    yield from _descriptor_problems(conn, num_keypoints)
+    for table in ("matches", "two_view_geometries"):
+        yield from _match_problems(conn, table, image_size, num_keypoints)
+
+
+def _camera_problems(conn: sqlite3.Connection, image_size: dict[int, tuple[float, float]]) -> Iterator[str]:
+    """The cameras' and images' rows; fills `image_size` (image id -> its camera's width, height)."""
     size = {}
     for cid, model, w, h, params in conn.execute("SELECT camera_id, model, width, height, params FROM cameras"):
         n, blob = _num_params(model), params or b""
@@ -55,12 +66,15 @@ def _blob_problems(conn: sqlite3.Connection) -> Iterator[str]:
         if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
             yield f"camera {cid}: size {w!r} x {h!r}"
         size[cid] = (w, h) if isinstance(w, int) and isinstance(h, int) else (math.inf, math.inf)
-    image_size = {}
     for iid, name, cid in conn.execute("SELECT image_id, name, camera_id FROM images"):
         if cid not in size:
             yield f"image {iid} ({name!r}): its camera {cid!r} does not exist"
         image_size[iid] = size.get(cid, (math.inf, math.inf))
-    num_keypoints: dict[int, int] = {}
+
+
+def _keypoint_problems(conn: sqlite3.Connection, image_size: dict[int, tuple[float, float]],
+                       num_keypoints: dict[int, int]) -> Iterator[str]:
+    """The keypoint blobs; fills `num_keypoints` (image id -> rows) for the sound ones."""
     for iid, rows, cols, data in conn.execute("SELECT image_id, rows, cols, data FROM keypoints"):
         nbytes = len(data or b"")
         if iid not in image_size:
@@ -81,6 +95,9 @@ def _blob_problems(conn: sqlite3.Connection) -> Iterator[str]:
         elif (cols == 6 and np.any(kp[:, 2] * kp[:, 5] - kp[:, 3] * kp[:, 4] == 0)) or \
                 (cols == 4 and np.any(kp[:, 2] <= 0)):
             yield f"keypoints of image {iid}: keypoints of zero size (a block of zeros)"
+
+
+def _descriptor_problems(conn: sqlite3.Connection, num_keypoints: dict[int, int]) -> Iterator[str]:
     for iid, rows, cols, data in conn.execute("SELECT image_id, rows, cols, data FROM descriptors"):
         nbytes = len(data or b"")
         if not (isinstance(rows, int) and isinstance(cols, int) and rows >= 0 and cols > 0
@@ -90,37 +107,41 @@ def _blob_problems(conn: sqlite3.Connection) -> Iterator[str]:
             yield f"descriptors of image {iid}: {rows} for {num_keypoints[iid]} keypoints"
         elif rows and nbytes == rows * cols and not np.all(np.frombuffer(data, np.uint8).reshape(rows, cols).any(1)):
             yield f"descriptors of image {iid}: all-zero descriptors (a block of zeros)"  # SIFT's are normalised
-    for table in ("matches", "two_view_geometries"):
-        extra = ", config, F, E, H" if table == "two_view_geometries" else ""
-        for row in conn.execute(f"SELECT pair_id, rows, cols, data{extra} FROM {table}"):
-            pid, rows, cols, data = row[:4]
-            nbytes = len(data or b"")
-            id1, id2 = pair_id_to_image_pair(pid) if isinstance(pid, int) else (None, None)
-            if id1 not in image_size or id2 not in image_size:
-                yield f"{table} of pair id {pid!r}: image id(s) {id1}, {id2} do not exist"
-                continue
-            if not (isinstance(rows, int) and rows >= 0 and cols == 2 and nbytes == 8 * rows):
-                yield f"{table} of images {id1}/{id2}: {nbytes} bytes for {rows!r} x {cols!r} uint32"
-                continue
-            if rows:
-                m = np.frombuffer(data, "<u4").reshape(rows, 2)
-                if int(m[:, 0].max()) >= num_keypoints.get(id1, 0) or int(m[:, 1].max()) >= num_keypoints.get(id2, 0):
-                    yield f"{table} of images {id1}/{id2}: keypoint indices beyond the images' keypoints"
-                elif len(np.unique(_pair_keys(m))) != rows:  # the same correspondence twice: zeroed rows
-                    yield f"{table} of images {id1}/{id2}: repeated matches (a block of zeros)"
-            if extra:
-                config = row[4]
-                if not (isinstance(config, int) and 0 <= config < 64):
-                    yield f"two_view_geometries of images {id1}/{id2}: configuration {config!r}"
-                for name, blob in zip("FEH", row[5:8]):
-                    if blob and (len(blob) != 72 or not np.all(np.isfinite(np.frombuffer(blob, "<f8")))):
-                        yield f"two_view_geometries of images {id1}/{id2}: {name} is not a finite 3 x 3 matrix"
+
+
+def _match_problems(conn: sqlite3.Connection, table: str, image_size: dict[int, tuple[float, float]],
+                    num_keypoints: dict[int, int]) -> Iterator[str]:
+    """The rows of `table` (matches or two_view_geometries)."""
+    extra = ", config, F, E, H" if table == "two_view_geometries" else ""
+    for row in conn.execute(f"SELECT pair_id, rows, cols, data{extra} FROM {table}"):
+        pid, rows, cols, data = row[:4]
+        nbytes = len(data or b"")
+        id1, id2 = pair_id_to_image_pair(pid) if isinstance(pid, int) else (None, None)
+        if id1 not in image_size or id2 not in image_size:
+            yield f"{table} of pair id {pid!r}: image id(s) {id1}, {id2} do not exist"
+            continue
+        if not (isinstance(rows, int) and rows >= 0 and cols == 2 and nbytes == 8 * rows):
+            yield f"{table} of images {id1}/{id2}: {nbytes} bytes for {rows!r} x {cols!r} uint32"
+            continue
+        if rows:
+            m = np.frombuffer(data, "<u4").reshape(rows, 2)
+            if int(m[:, 0].max()) >= num_keypoints.get(id1, 0) or int(m[:, 1].max()) >= num_keypoints.get(id2, 0):
+                yield f"{table} of images {id1}/{id2}: keypoint indices beyond the images' keypoints"
+            elif len(np.unique(_pair_keys(m))) != rows:  # the same correspondence twice: zeroed rows
+                yield f"{table} of images {id1}/{id2}: repeated matches (a block of zeros)"
+        if extra:
+            config = row[4]
+            if not (isinstance(config, int) and 0 <= config < 64):
+                yield f"two_view_geometries of images {id1}/{id2}: configuration {config!r}"
+            for name, blob in zip("FEH", row[5:8]):
+                if blob and (len(blob) != 72 or not np.all(np.isfinite(np.frombuffer(blob, "<f8")))):
+                    yield f"two_view_geometries of images {id1}/{id2}: {name} is not a finite 3 x 3 matrix"
 
 
 def check_integrity(path: str | os.PathLike[str], *, max_problems: int = 10) -> list[str]:
     """SQLite's ``quick_check`` and, if it passes, :func:`_blob_problems`: up to ``max_problems``
-    problems, none for a sound database. Only reads. (``integrity_check`` found nothing more on 1800
-    damaged copies; it adds index checks that cost as much again.)"""
+    problems, none for a sound database. Only reads. Not ``integrity_check``: it found nothing more, at
+    twice the cost (docs/measurements.md, "Matching")."""
     p = Path(path)
     conn = connect_ro(p, READ_TIMEOUT)
     try:

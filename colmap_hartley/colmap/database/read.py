@@ -173,8 +173,7 @@ def read_verified_pairs(
         if name2 < name1:  # order by name, not by the run-dependent id
             name1, name2, m = name2, name1, m[:, ::-1]
             F = None if F is None else F.T
-        # Rows sorted too: RANSAC samples by position, so the same matches in another order would
-        # give another F (COLMAP stores them in id order, which multi-threaded extraction varies).
+        # Rows sorted: RANSAC samples by position, and COLMAP's order (by image id) varies from run to run.
         m = m[np.lexsort((m[:, 1], m[:, 0]))]
         out.append(
             PairMatches(name1, name2, np.ascontiguousarray(m), int(config), int(len(m)), F)

@@ -26,8 +26,7 @@ logger = logging.getLogger(__name__)
 __all__ = ["REQUIRED_SCHEMA", "check_database", "create_database"]
 
 
-#: Tables and columns that pycolmap 4.2.1 creates in an empty database (read from
-#: ``Database.open`` on a new file). Extra tables or columns are tolerated.
+#: Tables and columns that pycolmap 4.2.1 creates in an empty database; extra ones are tolerated.
 REQUIRED_SCHEMA: dict[str, frozenset[str]] = {
     "cameras": frozenset({"camera_id", "model", "width", "height", "params", "prior_focal_length"}),
     "images": frozenset({"image_id", "name", "camera_id"}),
