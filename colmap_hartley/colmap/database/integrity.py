@@ -27,7 +27,7 @@ __all__ = ["check_integrity", "require_intact"]
 @functools.cache
 def _num_params(model_id: int) -> int | None:
     try:
-        return len(pycolmap.Camera.create_frommodel_name(1, model_name(model_id), 1.0, 2, 2).params)
+        return len(pycolmap.Camera.create_from_model_name(1, model_name(model_id), 1.0, 2, 2).params)
     except (DatabaseError, ValueError, TypeError):
         return None
 
