@@ -384,3 +384,18 @@ def test_the_package_exports_the_public_names_of_its_modules() -> None:
             assert getattr(dbm, name) is getattr(module, name), (module.__name__, name)
             assert name in dbm.__all__
     assert sorted(dbm.__all__) == sorted(set(dbm.__all__))
+
+
+def test_a_sound_database_passes_the_integrity_checks_and_a_bad_camera_does_not(syn_db: Path) -> None:
+    assert dbm.check_integrity(syn_db) == []
+    dbm.require_intact(syn_db)
+    conn = sqlite3.connect(syn_db, isolation_level=None)
+    try:
+        conn.execute("UPDATE cameras SET params = ? WHERE camera_id = (SELECT MIN(camera_id) FROM cameras)",
+                     (b"\0" * 12,))
+    finally:
+        conn.close()
+    problems = dbm.check_integrity(syn_db)
+    assert len(problems) == 1 and "12 bytes of parameters where its model has" in problems[0]
+    with pytest.raises(dbm.DatabaseDamaged, match="is damaged"):
+        dbm.require_intact(syn_db)
