@@ -59,6 +59,7 @@ from colmap_hartley import pipeline  # noqa: E402
 from colmap_hartley.calibrate.focal_lengths import FocalStatus  # noqa: E402
 from colmap_hartley.colmap import database, features, mapping, matching  # noqa: E402
 from colmap_hartley.colmap.conventions import default_focal  # noqa: E402
+from colmap_hartley.colmap.models import read_model  # noqa: E402
 from colmap_hartley.options import as_dict, load_options  # noqa: E402
 from colmap_hartley.statuses import describe  # noqa: E402
 
@@ -78,6 +79,7 @@ SUBSET_KINDS = ["whole", "pairs", "triples"]
 NUM_THREADS = 2
 EXTRACTION_THREADS = 1  # deterministic image ids (see build_shared_db)
 SEED = 0
+LOCK_TIMEOUT = load_options().lock_timeout
 NUM_TRIPLES = 5
 CAMERA_SENSOR = int(pycolmap.SensorType.CAMERA.value)
 
@@ -223,11 +225,11 @@ def build_shared_db(s: ImageSet, work: Path, reuse: bool, feature_overrides: dic
     # alone. On this machine one thread was not slower (lund: 10 s either way).
     # The whole set's settings serve its subsets too (one extraction for all methods), so pairs and
     # triples here have fewer keypoints than `init` would extract for a folder of two or three.
-    skipped = features.extract(db, s.image_dir, fo, num_threads=EXTRACTION_THREADS).skipped
+    skipped = features.extract(db, s.image_dir, fo, num_threads=EXTRACTION_THREADS, lock_timeout=LOCK_TIMEOUT).skipped
     t1 = time.perf_counter()
     if skipped:
         logger.warning("%s: skipped images %s", s.name, skipped)
-    matching.match(db, mo, num_threads=NUM_THREADS, seed=SEED)
+    matching.match(db, mo, num_threads=NUM_THREADS, seed=SEED, lock_timeout=LOCK_TIMEOUT)
     t2 = time.perf_counter()
     timings = {"features": round(t1 - t0, 2), "matching": round(t2 - t1, 2)}
     meta.write_text(json.dumps({"key": key, "timings_s": timings}))
@@ -249,7 +251,8 @@ def _incremental(db: Path, image_dir: Path, out: Path) -> dict:
 
 
 def _global(db: Path, image_dir: Path, out: Path) -> dict:
-    return mapping.global_mapping(db, image_dir, out, None, num_threads=NUM_THREADS, seed=SEED)
+    return mapping.global_mapping(db, image_dir, out, None, num_threads=NUM_THREADS, seed=SEED,
+                                  lock_timeout=LOCK_TIMEOUT)
 
 
 def _vgc(db: Path) -> bool:
@@ -298,7 +301,7 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
             if sparse.is_dir():
                 for d in sorted(sparse.iterdir()):
                     if d.is_dir() and d.name.isdigit() and (d / "images.bin").exists():
-                        res["models"][int(d.name)] = mapping.read_model(d)
+                        res["models"][int(d.name)] = read_model(d)
         elif method == "colmap_default":
             res["focal_before"] = db_focals(db)
             t = time.perf_counter()
@@ -317,7 +320,8 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
             res["timings_s"]["map"] = round(time.perf_counter() - t, 3)
         elif method == "oracle":
             recs = database.read_images(db)
-            database.write_focal_lengths(db, {recs[n].camera_id: s.focal[n] for n in names}, set_prior=True)
+            database.write_focal_lengths(db, {recs[n].camera_id: s.focal[n] for n in names}, set_prior=True,
+                                        timeout=LOCK_TIMEOUT)
             res["focal_before"] = db_focals(db)
             t = time.perf_counter()
             res["models"] = _incremental(db, work, work / "sparse")

@@ -6,6 +6,7 @@ each), under names with spaces in a folder with a space, in one database with a 
 
 from __future__ import annotations
 
+import inspect
 import json
 import shutil
 from pathlib import Path
@@ -29,6 +30,13 @@ def test_auto_num_words_is_a_clipped_power_of_two():
     for n in (5_000, 70_000, 300_000):
         w = retrieval.auto_num_words(n)
         assert w & (w - 1) == 0 and (n / w >= 64 or w == 256)
+
+
+@pytest.mark.parametrize("function", [features.extract, matching.match])
+def test_lock_timeout_comes_from_the_caller(function):
+    """No default: the one default is `InitOptions.lock_timeout`."""
+    parameter = inspect.signature(function).parameters["lock_timeout"]
+    assert parameter.kind is inspect.Parameter.KEYWORD_ONLY and parameter.default is inspect.Parameter.empty
 
 
 def test_top_scale_indices_choose_as_colmap_does():
@@ -74,7 +82,7 @@ def two_rooms(tmp_path_factory):
             shutil.copy(scene.image_dir / name, images / dst)
             room[dst] = label
     db = root / "data base.db"
-    features.extract(db, images, load_options().features, num_threads=2)
+    features.extract(db, images, load_options().features, num_threads=2, lock_timeout=30.0)
     return db, images, room
 
 
@@ -136,13 +144,13 @@ def test_matching_by_retrieval_pairs_within_rooms(two_rooms, tmp_path):
     shutil.copy(src, db)
     options = load_options(overrides={"matching": {"strategy": "retrieval", "retrieval": {
         "num_words": 256, "num_neighbors": 3, "max_num_features": 100_000}}}).matching
-    done = matching.match(db, options, num_threads=2, seed=0)
+    done = matching.match(db, options, num_threads=2, seed=0, lock_timeout=30.0)
     assert done.strategy is matching.Strategy.RETRIEVAL and done.vocabulary is not None
     graph = database.read_pair_graph(db)
     # each image met at most its 3 neighbours and was met by others: far fewer than 45 pairs
     assert 0 < len(graph) <= 10 * 3
     assert all(room[a] == room[b] for a, b, n, _ in graph if n >= 15)
-    again = matching.match(db, options, num_threads=2, seed=0)
+    again = matching.match(db, options, num_threads=2, seed=0, lock_timeout=30.0)
     assert again.vocabulary.reused and database.read_pair_graph(db) == graph
 
 

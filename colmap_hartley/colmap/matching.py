@@ -44,8 +44,7 @@ class MatchingOptions:
     sequential_overlap: int = 10
     vocab_tree_path: str = ""
     retrieval: RetrievalOptions = field(default_factory=RetrievalOptions)
-    # COLMAP's defaults for matching and verification (verification with 4 px: our own robust F,
-    # for the focal lengths, uses the tighter `fundamental.max_error`).
+    # COLMAP's defaults (its 4 px verification; our own F for the focal lengths uses `fundamental.max_error`).
     max_num_matches: int = 32768
     verification_min_inliers: int = 15
     verification_max_error: float = 4.0
@@ -85,7 +84,7 @@ def match(
     num_threads: int,
     seed: int,
     on_progress: Callable[[int, int | None], None] | None = None,
-    lock_timeout: float = 30.0,
+    lock_timeout: float,
 ) -> Matched:
     """Match and geometrically verify the pairs that have no matches yet; return what was done.
 
