@@ -22,7 +22,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
-__all__ = ["WriteFailed", "atomic_dir", "atomic_file", "check_room", "check_writable", "describe", "make_dirs",
+__all__ = ["WriteFailed", "atomic_dir", "atomic_file", "check_room", "check_writable", "make_dirs", "reason",
            "remove_stale_temporaries", "replace_dir", "size_limit", "temp_name", "write_bytes", "write_text"]
 
 
@@ -51,7 +51,7 @@ def size_limit() -> int | None:
     return None if soft == resource.RLIM_INFINITY else int(soft)
 
 
-def describe(exc: BaseException) -> str:
+def reason(exc: BaseException) -> str:
     """Why a write failed, in a few words (an OSError by its errno)."""
     if isinstance(exc, OSError):
         if exc.errno == errno.EFBIG:
@@ -84,7 +84,7 @@ def _fsync_dir(path: Path) -> None:
 
 
 def _failed(what: str, path: Path, exc: BaseException) -> WriteFailed:
-    return WriteFailed(f"could not write {what} {path}: {describe(exc)}", path)
+    return WriteFailed(f"could not write {what} {path}: {reason(exc)}", path)
 
 
 def make_dirs(path: str | os.PathLike, *, what: str = "the folder") -> Path:

@@ -598,9 +598,13 @@ def test_ctrl_c_stops_matching_and_the_database_stays_sound(unmatched):
         from colmap_hartley.colmap import matching
         from colmap_hartley.options import load_options
 
+        calls = []
+
         def wait_for_the_signal(n, total):
-            print("progress", flush=True)
-            time.sleep(120)
+            calls.append(n)
+            if len(calls) == 1:  # the first report only: the stage's last one follows the interrupt
+                print("progress", flush=True)
+                time.sleep(120)
 
         try:
             matching.match({str(unmatched)!r}, load_options().matching, num_threads=1, seed=0,

@@ -271,7 +271,7 @@ def _lens_scene(rng, *, n_cams=5, k1=-0.2, focal=1380.0, noise_px=0.4, outliers=
 
 def test_lens_stage_recovers_focal_and_k1_where_the_pinhole_model_does_not():
     from colmap_hartley.calibrate import pairs as pairs_stage
-    from colmap_hartley.pipeline import image_inputs
+    from colmap_hartley.stages import image_inputs
 
     snap, truth = _lens_scene(np.random.default_rng(5))
     observed = pairs_stage.estimate_pairs(snap, fundamental.FundamentalOptions(), seed=0)

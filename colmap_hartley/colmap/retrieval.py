@@ -198,7 +198,7 @@ def _build(db: pycolmap.Database, vocab: Path, options: RetrievalOptions, num_wo
         os.replace(tmp, vocab)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        raise files.WriteFailed(f"could not write the vocabulary {vocab}: {files.describe(exc)}", vocab) from exc
+        raise files.WriteFailed(f"could not write the vocabulary {vocab}: {files.reason(exc)}", vocab) from exc
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -18,7 +18,7 @@ from collection import Collection, draw_spec, make_collection
 from colmap_hartley.calibrate import pairs as pairs_stage
 from colmap_hartley.calibrate import stage as calibrate_stage
 from colmap_hartley.options import InitOptions, load_options
-from colmap_hartley.pipeline import image_inputs
+from colmap_hartley.stages import image_inputs
 
 
 def calibrate(col: Collection, options: InitOptions):

@@ -31,7 +31,8 @@ def main() -> None:
     bad.sort(key=lambda b: -abs(b[1]))
     print(f"{len(bad)} of {total} '{args.status}' claims beyond 2 sigma")
     for z, e, seed, n, s, im in bad[:args.top]:
-        print(f"seed {seed:5d} {n} {s['stratum']:13s} {s['camera_mode']:9s} {s['lens_mode']:10s} views {s['num_views']:2d} "
+        print(f"seed {seed:5d} {n} {s['stratum']:13s} {s['camera_mode']:9s} {s['lens_mode']:10s} "
+              f"views {s['num_views']:2d} "
               f"err {100 * e:+6.1f}% sigma {100 * im['sigma']:5.1f}% z {z:5.1f} pairs {im.get('pairs')} "
               f"k1 {im['true_k1']:+.3f}/{(im.get('k1') or 0):+.3f} ({im.get('k1_status')}) crop {im['cropped']} "
               f"resize {im['resized']} group {im.get('group')}")

@@ -79,7 +79,7 @@ def backup_database(path: str | os.PathLike[str], *, check: bool = True) -> Path
         remove_database_files(tmp)
         if isinstance(exc, sqlite3.Error) and is_lock(exc):
             raise locked(p, READ_TIMEOUT) from exc
-        reason = sqlite_reason(exc) if isinstance(exc, sqlite3.Error) else files.describe(exc)
+        reason = sqlite_reason(exc) if isinstance(exc, sqlite3.Error) else files.reason(exc)
         raise DatabaseWriteFailed(f"could not write the backup {backup}: {reason}; {UNCHANGED}", backup) from exc
     except BaseException:
         remove_database_files(tmp)
