@@ -73,7 +73,7 @@ def _scene(run: Run, folder: Path, snap: database.Snapshot, timings: Timings, *,
         images = {n: written[n] for n in snap.images}
         rec = stages.build_seed_model(db_path, snap, images, seed, calib, images_in, folder,
                                       options) if run.reconstruct else None
-    result, chosen = mapping.MappingResult({}), None
+    result, chosen, sigmas = mapping.MappingResult({}), None, {}
     if run.reconstruct:
         with timings.stage("map"):
             result = mapping.run_mapping(db_path, run.image_dir, folder, rec, images, options.mapping,
@@ -84,10 +84,12 @@ def _scene(run: Run, folder: Path, snap: database.Snapshot, timings: Timings, *,
             if chosen is not None:
                 written = database.read_images(db_path)
                 images = {n: written[n] for n in snap.images}
+            sigmas = stages.final_sigmas(result, chosen, options)
     with timings.stage("export"):
         summaries = {i: models.model_summary(m) for i, m in result.models.items()}
         report = build_report(database=db_path, backup=None, output=folder, images=images, lens=lens_result,
-                              seed=seed, model_summaries=summaries, options=as_dict(options), selection=chosen)
+                              seed=seed, model_summaries=summaries, options=as_dict(options), selection=chosen,
+                              final_sigmas=sigmas, best_model=result.best)
         if result.best is not None:
             report.export = stages.export_model(result.best, folder, options, caption(result.best), run.worker)
     return report

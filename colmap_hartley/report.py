@@ -27,6 +27,7 @@ from colmap_hartley.scenes import SceneSplit
 from colmap_hartley.selection.decisions import DecisionKind
 from colmap_hartley.selection.principal_points import CameraVerdict
 from colmap_hartley.selection.stage import Selection
+from colmap_hartley.selection.uncertainty import CameraSigma
 from colmap_hartley.statuses import describe
 
 __all__ = ["CollectionReport", "ImageSummary", "PairSummary", "Report", "build_report", "format_summary",
@@ -57,12 +58,16 @@ class ImageSummary:
     principal_point: PrincipalPointPrior | None = None  # where focal_init assumes it
     final: RegisteredImage | None = None  # after mapping (largest model holding it)
     pp_decision: CameraVerdict | None = None  # the selection's verdict on its camera's principal point
+    final_sigma: CameraSigma | None = None  # its camera's sigmas in the largest model (`selection.uncertainty`)
 
     def to_json(self) -> dict:
         out = {"camera_id": self.camera_id, "width": self.width, "height": self.height,
                "focal_init": _fin(self.focal_init, 3), "focal_status": describe(self.focal_status, self.focal_detail),
                "focal_sigma": _fin(self.focal_sigma, 5), "focal_sigma_noise": _fin(self.focal_sigma_noise, 5),
                "focal_pairs": self.focal_pairs, "focal_final": _fin(self.focal_final, 3),
+               "focal_final_sigma": None if self.final_sigma is None else _fin(self.final_sigma.focal, 5),
+               "pp_final_sigma": None if self.final_sigma is None or self.final_sigma.principal_point is None
+               else [round(v, 3) for v in self.final_sigma.principal_point],
                "registered": self.registered}
         lens = self.lens
         out.update({"k1_init": None if lens is None else _fin(lens.k1, 5),
@@ -261,7 +266,8 @@ def write_json(path: Path, data) -> Path:
 
 def build_report(*, database: Path, backup: Path | None, output: Path, images: dict, lens: LensCalibration,
                  seed: SeedChoice, model_summaries: dict[int, ModelSummary], options: dict,
-                 selection: Selection | None = None) -> Report:
+                 selection: Selection | None = None, final_sigmas: dict[int, CameraSigma] | None = None,
+                 best_model=None) -> Report:
     """The report from the stages' results: `images` the database records by name, `lens` the
     calibration stage's, `model_summaries` `models.model_summary` of every model, `selection` the
     model selection after mapping."""
@@ -280,6 +286,9 @@ def build_report(*, database: Path, backup: Path | None, output: Path, images: d
                                        f.sigma_noise, f.num_pairs, None if fin is None else fin.focal, fin is not None,
                                        lens.lenses.get(name), f.principal_point, fin,
                                        pp_verdicts.get(None if fin is None else fin.camera_id))
+        if fin is not None and best_model is not None and any(
+                im.name == name and im.has_pose for im in best_model.images.values()):
+            per_image[name].final_sigma = (final_sigmas or {}).get(fin.camera_id)
     geometry = {(p.name1, p.name2): p for p in lens.geometries}
     distortion = {(d.name1, d.name2): d for d in lens.pairs}
     pair_summaries = []

@@ -21,6 +21,7 @@ from colmap_hartley.parallel import PairMap
 from colmap_hartley.prepare import InitError
 from colmap_hartley.selection import stage as model_selection
 from colmap_hartley.selection.cameras import reassign_cameras
+from colmap_hartley.selection.uncertainty import CameraSigma, model_sigmas
 from colmap_hartley.timing import progress_bar
 
 logger = logging.getLogger("colmap_hartley.pipeline")
@@ -210,6 +211,17 @@ def select_after_mapping(db_path: Path, output: Path, result: mapping.MappingRes
     result.models[index] = sel.model
     models.write_reconstruction(sel.model, output / "sparse" / str(index))
     return sel
+
+
+def final_sigmas(result: mapping.MappingResult, chosen: model_selection.Selection | None,
+                 options: InitOptions) -> dict[int, CameraSigma]:
+    """Each camera's focal (and freed principal point's) sigma in the largest model: what to trust after
+    mapping (`selection.uncertainty`)."""
+    best = result.best
+    if best is None or best.num_reg_images() < 2:
+        return {}
+    freed = set(chosen.freed) if chosen is not None else set()
+    return model_sigmas(best, options.selection, num_threads=options.num_threads, free_principal_points=freed)
 
 
 def export_model(rec: pycolmap.Reconstruction, output: Path, options: InitOptions, caption: list[str] = (),

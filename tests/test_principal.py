@@ -25,9 +25,17 @@ def test_size_prior(w, h, source):
     if source == "native":
         assert p.sigma_px == (0.01 * max(w, h),) * 2 and p.source.known
     else:
-        assert p.sigma_px == pytest.approx((w / math.sqrt(12), h / math.sqrt(12))) and not p.source.known
+        crop = principal.crop_offset_std(0.5) / (math.sqrt(2) if source == "resized or cropped" else 1)
+        assert p.sigma_px == pytest.approx((w * crop, h * crop)) and not p.source.known
     with pytest.raises(ValueError):
         principal.size_prior(0, 10, (0, 5), 0.01)
+
+
+def test_the_crop_offset_std_is_that_of_uniform_crops():
+    rng = np.random.default_rng(0)
+    k = rng.uniform(0.5, 1.0, 200_000)
+    offset = (1 - k) / 2 - rng.uniform(0, 1, k.size) * (1 - k)  # of the full frame, from the crop's centre
+    assert np.std(offset / k) == pytest.approx(principal.crop_offset_std(0.5), rel=0.01)
 
 
 def test_a_whole_frame_resize_keeps_a_cameras_aspect_within_rounding():

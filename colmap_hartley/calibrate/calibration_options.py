@@ -6,6 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import StrEnum
 
+from scipy.special import ndtri  # the normal quantile (scipy.stats: 0.3 s to import)
+
 from colmap_hartley.calibrate.principal import PrincipalPointMode
 from colmap_hartley.validation import OptionError, check_fields
 
@@ -29,6 +31,8 @@ class CalibrationOptions:
     principal_point_sigma: float = 0.01
     # Where the principal points may be: from the image sizes (auto), near the centre, or anywhere (`principal`).
     principal_point: PrincipalPointMode = PrincipalPointMode.AUTO
+    # A cropped photo keeps at least this fraction of each side (its pp prior: `principal.crop_offset_std`).
+    crop_min_keep: float = 0.5
     # A pair's focal lengths are used only when this fraction of its resamples also gives real ones...
     min_ok_fraction: float = 0.8
     # ... and their spread (std of log f, ~ relative error) is below this.
@@ -49,16 +53,28 @@ class CalibrationOptions:
     max_shared_sigma: float = 0.10
     # ... and when this fraction of its pairs, each alone, has its minimum within 15 % of the pooled one.
     min_shared_agreement: float = 0.5
+    # How far the fit's weights are drawn from each pair's own spread toward the typical pair's (0: none).
+    pair_sigma_shrink: float = 0.0
     # Smallest relative spread of a pair's focal lengths: the bootstrap cannot see every error (pp, distortion).
     min_pair_sigma: float = 0.003
     # Focal lengths outside [min, max] x the larger image side are implausible for any camera.
     focal_bounds: tuple[float, float] = (0.1, 20.0)
+    # "ok" promises: at most this share of the "ok" focal lengths (a Gaussian error of the reported sigma) ...
+    claim_error_rate: float = 0.005
+    # ... are off by more than this (relative): hence "ok" when sigma <= claim_max_error / z(1 - rate / 2).
+    claim_max_error: float = 0.10
+
+    @property
+    def max_claim_sigma(self) -> float:
+        """The largest sigma an "ok" focal may have (3.56 % at the defaults)."""
+        return self.claim_max_error / float(ndtri(1.0 - self.claim_error_rate / 2.0))
 
     def __post_init__(self):
         check_fields(self, non_negative=("bootstrap_samples", "principal_point_sigma", "min_conditioning",
                                          "min_inliers", "min_pair_sigma"),
-                     positive=("max_pair_sigma", "share_max_spread", "max_shared_sigma"),
-                     fractions=("min_ok_fraction", "share_confidence", "max_homography_ratio", "min_shared_agreement"))
+                     positive=("max_pair_sigma", "share_max_spread", "max_shared_sigma", "claim_max_error"),
+                     fractions=("min_ok_fraction", "share_confidence", "pair_sigma_shrink", "crop_min_keep",
+                                "max_homography_ratio", "min_shared_agreement", "claim_error_rate"))
         lo, hi = self.focal_bounds
         if not 0 < lo < hi:
             raise OptionError(f"focal_bounds: expected 0 < min < max, got {list(self.focal_bounds)}")

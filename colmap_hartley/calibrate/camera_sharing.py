@@ -166,7 +166,9 @@ def pooled_shared_focal(pairs: list[PairInput], images: dict[str, ImageInput], n
     too few pairs agree on their own (forward motion gives every pair a different, flat minimum).
     The bootstrap draws with `seed`.
     """
-    use = [p for p in pairs if p.name1 in names and p.name2 in names and len(p.x1) >= options.min_inliers]
+    # A plane, a pure rotation or copies of one photo determine no F: they cannot say a focal either.
+    use = [p for p in pairs if p.name1 in names and p.name2 in names and len(p.x1) >= options.min_inliers
+           and p.homography_ratio <= options.max_homography_ratio and not p.not_separable]
     if len(use) < 2:
         return None
     side = max(max(images[n].width, images[n].height) for n in names)

@@ -78,11 +78,17 @@ class _Design:
         return pair_blocks.at_slots(self.slot, theta) + self.c
 
 
-def _design(use: list[PairEstimate], group_of: dict[str, int], fixed: dict[int, float], index: dict[int, int]
-            ) -> _Design:
+def _design(use: list[PairEstimate], group_of: dict[str, int], fixed: dict[int, float], index: dict[int, int],
+            shrink: float = 0.0) -> _Design:
     meas = np.log(np.array([[e.f1, e.f2] for e in use]))
-    cov = np.array([[[e.sigma1**2, e.rho * e.sigma1 * e.sigma2], [e.rho * e.sigma1 * e.sigma2, e.sigma2**2]]
-                    for e in use])
+    s = np.array([[e.sigma1, e.sigma2] for e in use])
+    if shrink > 0:
+        # A pair's spread is measured from its own noisy F, and correlates with its error where the
+        # configuration is near-degenerate: weights drawn partly toward the typical pair's.
+        s = np.exp((1 - shrink) * np.log(s) + shrink * np.median(np.log(s)))
+    rho = np.array([e.rho for e in use])
+    cov = np.stack([np.stack([s[:, 0] ** 2, rho * s[:, 0] * s[:, 1]], -1),
+                    np.stack([rho * s[:, 0] * s[:, 1], s[:, 1] ** 2], -1)], 1)
     slot = np.array([[index.get(group_of[e.name1], -1), index.get(group_of[e.name2], -1)] for e in use])
     c = np.array([[0.0 if index.get(group_of[n], -1) >= 0 else np.log(fixed[group_of[n]])
                    for n in (e.name1, e.name2)] for e in use])
@@ -131,7 +137,8 @@ def _with_nuisances(cov: np.ndarray, d: _Design, Hinv: np.ndarray, w: np.ndarray
 
 
 def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: dict[int, float],
-               nuisances: list[Nuisance] = (), iterations: int = 20, cauchy: float = 3.0) -> GroupFit:
+               nuisances: list[Nuisance] = (), iterations: int = 20, cauchy: float = 3.0,
+               shrink: float = 0.0) -> GroupFit:
     """Generalised least squares of log f over the usable pairs, one unknown per free group.
 
     Each usable pair p between groups a and b measures (log f_a, log f_b) = (l1, l2) with the
@@ -149,7 +156,7 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     index = {g: i for i, g in enumerate(free)}
     if not use or not free:
         return GroupFit({}, {}, 0.0, 0, np.zeros(len(use)))
-    d = _design(use, group_of, fixed, index)
+    d = _design(use, group_of, fixed, index, shrink)
     theta, w, d2 = _irls(d, iterations, cauchy)
     H, _ = d.normal_equations(w)
     dof = max(2 * len(use) - d.size, 1)
@@ -163,3 +170,4 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     return GroupFit({g: float(np.exp(theta[i])) for g, i in index.items()},
                     {g: float(sig[i]) for g, i in index.items()}, chi2, dof, w,
                     {g: float(sig_noise[i]) for g, i in index.items()})
+

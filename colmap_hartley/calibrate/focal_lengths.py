@@ -27,7 +27,7 @@ __all__ = ["Calibration", "FocalStatus", "ImageFocal", "focal_lengths_from_pairs
 class FocalStatus(StrEnum):
     """How far an image's focal length can be trusted."""
 
-    OK = "ok"  # backed by well-conditioned pairs, sigma within `max_pair_sigma`
+    OK = "ok"  # backed by well-conditioned pairs, sigma within `CalibrationOptions.max_claim_sigma`
     PRIOR = "prior"  # the user's own value, kept
     SHARED = "shared"  # known only through its camera group
     WEAK = "weak"  # a value, but a loose one
@@ -69,12 +69,13 @@ class _Cameras:
 
 
 def _fit_cameras(groups: list[list[str]], estimates: list[PairEstimate], images: dict[str, ImageInput],
-                 pp_sigma: dict[str, tuple[float, float]], nuisances: list[Nuisance]) -> _Cameras:
+                 pp_sigma: dict[str, tuple[float, float]], nuisances: list[Nuisance],
+                 options: CalibrationOptions) -> _Cameras:
     """`fit_focals` over `groups`, the users' focal lengths fixed, the principal points a nuisance."""
     group_of = {n: g for g, members in enumerate(groups) for n in members}
     fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
     fit = fit_focals(estimates, group_of, fixed, [principal_point_nuisance(estimates, group_of, pp_sigma),
-                                                  *nuisances])
+                                                  *nuisances], shrink=options.pair_sigma_shrink)
     return _Cameras(groups, group_of, fit)
 
 
@@ -87,9 +88,9 @@ def focal_lengths_from_pairs(pairs: list[PairInput], images: dict[str, ImageInpu
     floor = {n: d.excess_spread for d in notes for n in d.members}
     pp_prior = principal_point_priors({n: (im.width, im.height) for n, im in images.items()},
                                       {n: im.pp for n, im in images.items()}, options.principal_point_sigma,
-                                      options.principal_point)
+                                      options.principal_point, options.crop_min_keep)
     pp_sigma = {n: p.sigma_px for n, p in pp_prior.items()}
-    cams = _fit_cameras(groups, estimates, images, pp_sigma, nuisances)
+    cams = _fit_cameras(groups, estimates, images, pp_sigma, nuisances, options)
     # Size classes none of whose images the pairs identify: one shared focal from all their pairs.
     merged: dict[frozenset[str], SharedFocal | None] = {}
     if options.share is not ShareMode.NEVER:
@@ -97,7 +98,7 @@ def focal_lengths_from_pairs(pairs: list[PairInput], images: dict[str, ImageInpu
         notes.extend(more)
     if merged:
         groups = [g for g in groups if not any(set(g) <= m for m in merged)] + [sorted(m) for m in merged]
-        cams = _fit_cameras(groups, estimates, images, pp_sigma, nuisances)
+        cams = _fit_cameras(groups, estimates, images, pp_sigma, nuisances, options)
     return Calibration(_image_focals(cams, merged, estimates, images, floor, pp_prior, options), estimates,
                        cams.groups, notes)
 
@@ -128,7 +129,7 @@ def _image_focals(cams: _Cameras, merged: dict[frozenset[str], SharedFocal | Non
                 # "shared": known only through its camera group
                 status, detail = (FocalStatus.OK if k else FocalStatus.SHARED), ""
                 sigma = float(np.hypot(fit.sigma[g], floor.get(n, 0.0)))
-                if sigma > options.max_pair_sigma:
+                if sigma > options.max_claim_sigma:
                     status, detail = FocalStatus.WEAK, _weak_detail(sigma, pp_prior[n], len(images))
                 out[n] = ImageFocal(n, fit.focal[g], sigma, status, k, g, fit.sigma_noise[g], detail)
             elif g in unidentified_shared:

@@ -10,9 +10,11 @@ length but moves the pp off the centre, and no pair of views can tell (F has 7 d
   whole frame keeps the ratio to within rounding and the pp at the centre;
 * "native": a camera's ratio and counts: the pp within `principal_point_sigma` of the centre;
 * "cropped": no camera's ratio; "resized or cropped": a camera's ratio at counts no camera writes
-  (the size cannot tell which). For these the pp may be anywhere in the image: std side / sqrt(12)
-  per axis (uniform over the image: a crop keeping at least half of each side keeps the original
-  centre inside it; nothing in a size bounds the crop further);
+  (the size cannot tell which). A crop is taken to keep at least `crop_min_keep` of each side (half,
+  by default) at a uniform position: the pp is then off the crop's centre by (1 - k) / (2k) of its
+  side at most, for a kept fraction k uniform in [crop_min_keep, 1] (`crop_offset_std`: 13.8 % of the
+  side per axis at one half); "resized or cropped" is either, evenly (the pp of a resize stays at the
+  centre): 9.8 % per axis. The multi-view fit (`focal_fit`) updates these priors where the pairs can;
 * where most images of a collection look cropped, a camera's size that no other image shares is as
   likely a crop as the others (an editor cropping most photos to their own windows also makes some
   camera-looking sizes); a size shared by several images is a camera's.
@@ -27,7 +29,8 @@ from collections import Counter
 from dataclasses import dataclass
 from enum import StrEnum
 
-__all__ = ["PrincipalPointMode", "PrincipalPointPrior", "PrincipalPointSource", "aspect_match", "is_native_size",
+__all__ = ["PrincipalPointMode", "PrincipalPointPrior", "PrincipalPointSource", "aspect_match", "crop_offset_std",
+           "is_native_size",
            "principal_point_priors", "size_prior"]
 
 #: Aspect ratios (long side / short side) that cameras, phones and video write: 1:1, 5:4, 4:3, 7:5
@@ -99,9 +102,21 @@ def is_native_size(width: int, height: int) -> bool:
     return aspect_match(width, height)[0] is not None and _native_count(width) and _native_count(height)
 
 
-def size_prior(width: int, height: int, centre: tuple[float, float], native_sigma: float) -> PrincipalPointPrior:
+def crop_offset_std(min_keep: float) -> float:
+    """Std of a crop's pp offset from its centre, a fraction of its side, for a kept fraction k uniform in
+    [min_keep, 1] and a uniform position: the offset is uniform within +-(1 - k) / (2k), so its variance
+    is the mean of (1 - k)^2 / (12 k^2) over k: (1 / a + 2 ln a - a) / (12 (1 - a)) for a = min_keep."""
+    a = float(min_keep)
+    if not 0 < a < 1:
+        raise ValueError(f"min_keep must be in (0, 1), got {a}")
+    return math.sqrt((1.0 / a + 2.0 * math.log(a) - a) / (12.0 * (1.0 - a)))
+
+
+def size_prior(width: int, height: int, centre: tuple[float, float], native_sigma: float,
+               crop_min_keep: float = 0.5) -> PrincipalPointPrior:
     """The pp prior of an image of this size around `centre` (its database pp, usually the image
-    centre); `native_sigma` is a camera's own pp error, a fraction of the larger side."""
+    centre); `native_sigma` is a camera's own pp error, a fraction of the larger side; a crop keeps at
+    least `crop_min_keep` of each side."""
     if not (width > 0 and height > 0):
         raise ValueError(f"image size must be positive, got {width} x {height}")
     aspect, _ = aspect_match(width, height)
@@ -109,34 +124,37 @@ def size_prior(width: int, height: int, centre: tuple[float, float], native_sigm
         s = native_sigma * max(width, height)
         return PrincipalPointPrior(centre, (s, s), PrincipalPointSource.NATIVE,
                                    f"{width}x{height} is a camera's size ({aspect})")
-    anywhere = (width / math.sqrt(12.0), height / math.sqrt(12.0))
+    crop = crop_offset_std(crop_min_keep)
+    cropped = (width * crop, height * crop)
+    either = (cropped[0] / math.sqrt(2.0), cropped[1] / math.sqrt(2.0))  # half of such sizes are resizes
     if aspect is None:
         long, short = max(width, height), min(width, height)
         name, r0 = min(STANDARD_ASPECTS, key=lambda a: abs(long - a[1] * short))
         cut, side = (long / r0 - short, "short") if long / short > r0 else (r0 * short - long, "long")
-        return PrincipalPointPrior(centre, anywhere, PrincipalPointSource.CROPPED,
+        return PrincipalPointPrior(centre, cropped, PrincipalPointSource.CROPPED,
                                    f"{width}x{height} (aspect {long / short:.3f}) is no camera's aspect ratio: "
                                    f"cropped (from a {name} frame, at least {cut:.0f} px off the {side} side)")
-    return PrincipalPointPrior(centre, anywhere, PrincipalPointSource.RESIZED_OR_CROPPED,
+    return PrincipalPointPrior(centre, either, PrincipalPointSource.RESIZED_OR_CROPPED,
                                f"{width}x{height} has a camera's aspect ratio ({aspect}) but not a camera's pixel "
                                "counts: resized or cropped, the size cannot tell which")
 
 
 def principal_point_priors(sizes: dict[str, tuple[int, int]], centres: dict[str, tuple[float, float]],
-                           native_sigma: float, mode: PrincipalPointMode) -> dict[str, PrincipalPointPrior]:
+                           native_sigma: float, mode: PrincipalPointMode,
+                           crop_min_keep: float = 0.5) -> dict[str, PrincipalPointPrior]:
     """The pp prior of every image of a collection (module docstring), by name."""
     out = {}
+    crop = crop_offset_std(crop_min_keep)
     for name, (w, h) in sizes.items():
         if mode is PrincipalPointMode.CENTRE:
             s = native_sigma * max(w, h)
             out[name] = PrincipalPointPrior(centres[name], (s, s), PrincipalPointSource.SAID_CENTRE,
                                             "the photos are uncropped (principal_point = centre)")
         elif mode is PrincipalPointMode.UNKNOWN:
-            out[name] = PrincipalPointPrior(centres[name], (w / math.sqrt(12.0), h / math.sqrt(12.0)),
-                                            PrincipalPointSource.SAID_UNKNOWN,
+            out[name] = PrincipalPointPrior(centres[name], (w * crop, h * crop), PrincipalPointSource.SAID_UNKNOWN,
                                             "the photos may be cropped (principal_point = unknown)")
         else:
-            out[name] = size_prior(w, h, centres[name], native_sigma)
+            out[name] = size_prior(w, h, centres[name], native_sigma, crop_min_keep)
     if mode is PrincipalPointMode.AUTO:
         count = Counter(sizes.values())
         cropped = sum(not p.source.known for p in out.values())
@@ -145,6 +163,7 @@ def principal_point_priors(sizes: dict[str, tuple[int, int]], centres: dict[str,
                 w, h = sizes[name]
                 if p.source.known and count[(w, h)] == 1:
                     out[name] = PrincipalPointPrior(
-                        p.centre, (w / math.sqrt(12.0), h / math.sqrt(12.0)), PrincipalPointSource.RESIZED_OR_CROPPED,
+                        p.centre, (w * crop / math.sqrt(2.0), h * crop / math.sqrt(2.0)),
+                        PrincipalPointSource.RESIZED_OR_CROPPED,
                         f"{p.reason}, but most images of the collection look cropped and none other has its size")
     return out

@@ -9,8 +9,11 @@ outcome of each decision.
 from __future__ import annotations
 
 import math
+import os
+import pickle
 import time
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 from collection import Collection, draw_spec, make_collection
@@ -21,14 +24,32 @@ from colmap_hartley.options import InitOptions, load_options
 from colmap_hartley.stages import image_inputs
 
 
-def calibrate(col: Collection, options: InitOptions):
+def calibrate(col: Collection, options: InitOptions, cache: Path | None = None):
+    """The stages between matching and the seed; with `cache`, the last focal fit's inputs are pickled
+    there (`refit.py` reruns the fit and the decisions on them in seconds)."""
     snap = col.snapshot
     observed = pairs_stage.estimate_pairs(snap, options.fundamental, seed=options.seed)
     images_in = image_inputs(snap.images)
     if not observed:
         return None
-    return calibrate_stage.calibrate(snap, observed, images_in, options.calibration, options.fundamental,
-                                     options.distortion, seed=options.seed)
+    calls = []
+    fit = calibrate_stage.focal_lengths_from_pairs
+
+    def recording(pairs, images, opts, **kw):
+        calls.append((pairs, images, kw))
+        return fit(pairs, images, opts, **kw)
+
+    calibrate_stage.focal_lengths_from_pairs = recording
+    try:
+        result = calibrate_stage.calibrate(snap, observed, images_in, options.calibration, options.fundamental,
+                                           options.distortion, seed=options.seed)
+    finally:
+        calibrate_stage.focal_lengths_from_pairs = fit
+    if cache is not None and calls:
+        cache.mkdir(parents=True, exist_ok=True)
+        with open(cache / f"{col.spec.seed}.pkl", "wb") as fh:
+            pickle.dump({"spec": col.spec, "truth": col.images, "call": calls[-1], "lenses": result.lenses}, fh)
+    return result
 
 
 def _fin(v):
@@ -99,7 +120,8 @@ def score_collection(seed: int, stratum: str | None = None, options: InitOptions
     t1 = time.perf_counter()
     options = options or load_options(None, {"export": {"render": False}})
     try:
-        result = calibrate(col, options)
+        cache = os.environ.get("BENCH_CACHE")
+        result = calibrate(col, options, Path(cache) if cache else None)
         error = None
     except Exception as exc:  # a crash is a finding of the bench, recorded with its row
         result, error = None, f"{type(exc).__name__}: {exc}"

@@ -1,0 +1,70 @@
+"""How far to trust the mapped model's intrinsics: each camera's focal sigma (and its principal point's,
+where free) from COLMAP's bundle-adjustment covariance at the final model, scaled by the noise the
+model's own residuals show.
+
+The principal point is a variable of the covariance problem for every camera of a model of three or more
+images, so a focal sigma includes what an unknown principal point adds, also where the model holds it at
+the centre (a real camera's is not exactly there); two views cannot separate a principal point from the
+relative pose, so theirs is held fixed. Coverage on the simulation bench: docs/reliability.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+from colmap_hartley.selection.observations import observations, residuals
+from colmap_hartley.selection.options import SelectionOptions
+from colmap_hartley.selection.refine import intrinsic_covariance
+
+__all__ = ["CameraSigma", "model_sigmas"]
+
+
+@dataclass(frozen=True)
+class CameraSigma:
+    """One camera's standard errors in the final model."""
+
+    camera_id: int
+    focal: float  # relative (std of log f)
+    principal_point: tuple[float, float] | None  # pixels, where the model frees the principal point
+    noise_px: float  # the reprojection noise sigma the covariance was scaled by
+
+
+def _noise_sigma(rec: pycolmap.Reconstruction, num_intrinsics: int) -> float:
+    """sqrt(RSS / dof), points and poses counted as parameters (3 per point, 6 per frame, less the gauge's 7)."""
+    res = residuals(rec, observations(rec))
+    ok = np.isfinite(res[:, 0])
+    frames = sum(1 for f in rec.frames.values() if f.has_pose)
+    dof = 2 * int(ok.sum()) - (3 * rec.num_points3D() + 6 * frames - 7) - num_intrinsics
+    return math.sqrt(float(np.sum(res[ok] ** 2)) / max(dof, 1))
+
+
+def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num_threads: int,
+                 free_principal_points: set[int] = frozenset()) -> dict[int, CameraSigma]:
+    """camera_id -> its sigmas in `rec` as it is (no refinement); {} when the covariance fails (a
+    degenerate model). `free_principal_points`: the cameras whose principal point the model frees."""
+    pp_nuisance = rec.num_reg_images() >= options.pp_min_images
+    cov = intrinsic_covariance(rec, principal_point_free=pp_nuisance, options=options, num_threads=num_threads)
+    if not cov:
+        return {}
+    n_intr = sum(len(c) for c in cov.values())
+    noise = _noise_sigma(rec, n_intr)
+    out = {}
+    for cid, c in cov.items():
+        cam = rec.cameras[cid]
+        idx = sorted(list(cam.focal_length_idxs()) + (list(cam.principal_point_idxs()) if pp_nuisance else [])
+                     + (list(cam.extra_params_idxs()) if options.refine_extra_params else []))
+        if c.shape[0] != len(idx):
+            continue
+        f_rows = [idx.index(i) for i in cam.focal_length_idxs()]
+        focal = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
+        f_sigma = noise * math.sqrt(max(float(np.mean([c[r, r] for r in f_rows])), 0.0)) / focal
+        pp = None
+        if pp_nuisance and cid in free_principal_points:
+            rows = [idx.index(i) for i in cam.principal_point_idxs()]
+            pp = tuple(noise * math.sqrt(max(float(c[r, r]), 0.0)) for r in rows)
+        out[int(cid)] = CameraSigma(int(cid), f_sigma, pp, noise)
+    return out
