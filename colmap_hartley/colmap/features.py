@@ -92,7 +92,7 @@ class Extraction:
     # names extracted now, by the SIFT settings used (first octave, feature cap)
     settings: dict[tuple[int, int], list[str]] = field(default_factory=dict)
     extracted: list[str] = field(default_factory=list)  # names extracted now
-    skipped: list[str] = field(default_factory=list)  # names that could not be used, with a warning
+    skipped: dict[str, str] = field(default_factory=dict)  # name -> why it could not be used (also a warning)
 
 
 def list_images(image_path: str | os.PathLike[str]) -> list[str]:
@@ -147,19 +147,19 @@ def feature_settings(options: FeatureOptions, *, num_images: int, max_side: int 
     return octave, options.max_num_features
 
 
-def _usable_files(image_path: Path, names: Iterable[str]) -> tuple[list[str], list[str]]:
-    """(good, skipped): missing, empty and truncated files are skipped with a warning."""
-    good, skipped = [], []
+def _usable_files(image_path: Path, names: Iterable[str]) -> tuple[list[str], dict[str, str]]:
+    """(good, skipped with why): missing, empty and truncated files are skipped with a warning."""
+    good, skipped = [], {}
     for name in names:
         file = image_path / name
         if not file.is_file() or file.stat().st_size == 0:
-            logger.warning("skipping %s: missing or empty file", name)
-            skipped.append(name)
+            skipped[name] = "missing or empty file"
         elif is_truncated_jpeg(file):
-            logger.warning("skipping %s: truncated JPEG (no end-of-image marker)", name)
-            skipped.append(name)
+            skipped[name] = "truncated JPEG (no end-of-image marker)"
         else:
             good.append(name)
+    for name, why in skipped.items():
+        logger.warning("skipping %s: %s", name, why)
     return good, skipped
 
 
@@ -213,9 +213,9 @@ def extract(
         if name in done:
             result.extracted.append(name)
         else:
-            logger.warning("skipping %s: COLMAP could not read it or extract features (see its log)", name)
-            result.skipped.append(name)
-    result.skipped.sort()
+            result.skipped[name] = "COLMAP could not read it or extract features"
+            logger.warning("skipping %s: %s (see its log)", name, result.skipped[name])
+    result.skipped = dict(sorted(result.skipped.items()))
     return result
 
 
