@@ -9,8 +9,10 @@ import numpy as np
 import pycolmap
 import pytest
 
+from colmap_hartley.export.focals import STATUS_COLOURS, FocalRow, draw_focals, focal_chart
 from colmap_hartley.export.ply import points_and_colours, write_ply
-from colmap_hartley.export.view import camera_records, choose_view
+from colmap_hartley.export.render import draw_legend
+from colmap_hartley.export.view import Framing, View, camera_records, choose_view
 from colmap_hartley.export.worker import RenderWorker, render_png
 
 o3d = pytest.importorskip("open3d")
@@ -151,19 +153,143 @@ def test_render_png_rejects_unknown_backend(synthetic_model, tmp_path) -> None:
         render_png(synthetic_model, tmp_path / "x.png", width=160, height=120, backends=("vulkan",))
 
 
-def test_view_frames_cameras_and_ignores_outliers(synthetic_model) -> None:
-    xyz, _ = points_and_colours(synthetic_model)
-    cameras = camera_records(synthetic_model)
-    view, depth = choose_view(xyz, cameras, 4 / 3)
-    assert len(cameras) == 8 and depth > 0
-    # The outliers at 500-2500 units do not push the eye away: it stays at the cameras' scale (~5).
-    assert np.linalg.norm(view.eye - view.target) < 50
-    # Every camera centre projects inside the view.
+def _on_screen(view: View, xyz: np.ndarray, aspect: float) -> np.ndarray:
+    """Points in the picture's coordinates: (-1, -1) to (1, 1) is the picture; NaN behind the eye."""
     forward = (view.target - view.eye) / np.linalg.norm(view.target - view.eye)
     right = np.cross(forward, view.up)
+    q = xyz - view.eye
+    z = q @ forward
     tan_y = np.tan(np.radians(view.vertical_fov_deg) / 2)
+    out = np.stack([(q @ right) / (z * tan_y * aspect), (q @ view.up) / (z * tan_y)], axis=1)
+    out[z <= 0] = np.nan
+    return out
+
+
+def _moved_cameras(factor: float, num: int, num_rigs: int = 10) -> pycolmap.Reconstruction:
+    """A synthetic model (points on the unit sphere, cameras 5 units out looking at it) with the
+    centres of its first `num` cameras moved `factor` times as far out."""
+    pycolmap.set_random_seed(0)
+    options = pycolmap.SyntheticDatasetOptions(num_rigs=num_rigs, num_frames_per_rig=1, num_points3D=500,
+                                               camera_model_id=pycolmap.CameraModelId.PINHOLE,
+                                               camera_params=[600.0, 600.0, 512.0, 384.0])
+    rec = pycolmap.synthesize_dataset(options)
+    for frame_id in sorted(rec.frames)[:num]:
+        frame = rec.frames[frame_id]
+        pose = frame.rig_from_world
+        frame.rig_from_world = pycolmap.Rigid3d(pose.rotation, pose.translation * factor)  # c = -R^T t scales
+    return rec
+
+
+def _fill(framing: Framing, xyz: np.ndarray, aspect: float) -> float:
+    """How much of the picture the points' 2-98 % extent spans, in its fuller direction (1: all of it)."""
+    s = _on_screen(framing.view, xyz, aspect)
+    return float(np.max(np.diff(np.nanpercentile(s, [2, 98], axis=0), axis=0)) / 2)
+
+
+def test_view_frames_the_points_not_far_off_cameras() -> None:
+    """Three of ten cameras 200 units out (points of radius 1): the points still fill the picture, the
+    far cameras are counted, not drawn (framing every camera, the points spanned 0.5 % of it)."""
+    rec = _moved_cameras(40.0, 3)
+    xyz, _ = points_and_colours(rec)
+    cameras = camera_records(rec)
+    framing = choose_view(xyz, cameras, 4 / 3)
+    assert _fill(framing, xyz, 4 / 3) > 0.3  # at least a third (view._MAX_ZOOM_OUT)
+    far = [i for i, c in enumerate(cameras) if np.linalg.norm(np.asarray(c["t"])) > 100]
+    assert len(far) == 3 and not set(far) & set(framing.shown)
+    assert framing.hidden == len(cameras) - len(framing.shown) >= 3
+    for i in framing.shown:  # what is drawn is inside the picture, in front of the eye
+        centre = -np.asarray(cameras[i]["R"]).T @ np.asarray(cameras[i]["t"])
+        assert np.all(np.abs(_on_screen(framing.view, centre[None], 4 / 3)) <= 1)
+
+
+def test_view_shows_every_camera_near_the_points() -> None:
+    rec = _moved_cameras(0.5, 10)  # every camera 2.5 units out
+    xyz, _ = points_and_colours(rec)
+    cameras = camera_records(rec)
+    framing = choose_view(xyz, cameras, 4 / 3)
+    assert framing.shown == list(range(10)) and framing.hidden == 0
+    assert _fill(framing, xyz, 4 / 3) > 0.3
     for cam in cameras:
-        q = -np.asarray(cam["R"]).T @ np.asarray(cam["t"]) - view.eye
-        z = q @ forward
-        assert z > 0
-        assert abs(q @ view.up) / z <= tan_y and abs(q @ right) / z <= tan_y * 4 / 3
+        centre = -np.asarray(cam["R"]).T @ np.asarray(cam["t"])
+        assert np.all(np.abs(_on_screen(framing.view, centre[None], 4 / 3)) <= 1)
+
+
+def test_view_keeps_the_reserved_bands_free() -> None:
+    rec = _moved_cameras(0.5, 10)
+    xyz, _ = points_and_colours(rec)
+    framing = choose_view(xyz, camera_records(rec), 4 / 3, reserve=0.15)
+    y = _on_screen(framing.view, xyz, 4 / 3)[:, 1]
+    assert np.nanpercentile(np.abs(y), 98) <= 0.70 + 1e-6  # 1 - 2 x 0.15
+
+
+def test_view_ignores_outlier_points(synthetic_model) -> None:
+    xyz, _ = points_and_colours(synthetic_model)
+    framing = choose_view(xyz, camera_records(synthetic_model), 4 / 3)
+    assert framing.frustum_depth > 0
+    # The outliers at 500-2500 units do not push the eye away: it stays at the cameras' scale (~5).
+    assert np.linalg.norm(framing.view.eye - framing.view.target) < 50
+    assert _fill(framing, xyz[:-5], 4 / 3) > 0.3
+
+
+def test_legend_names_the_hidden_cameras_and_draws_a_scale_bar() -> None:
+    view = View(eye=np.array([0.0, 0.0, 10.0]), target=np.zeros(3), up=np.array([0.0, 1.0, 0.0]),
+                vertical_fov_deg=45.0, near=0.01, far=100.0)
+    framing = Framing(view, 0.1, shown=[0, 1], hidden=3)
+    image = draw_legend(np.full((480, 640, 3), 255, np.uint8), framing, num_points=1234)
+    box = image[:90, :400]
+    assert (box.min(axis=2) < 80).sum() > 300  # text and the scale bar
+    red = (box[..., 0] > 150) & (box[..., 1] < 120) & (box[..., 2] < 120)
+    assert red.sum() > 10  # the frustum icon
+    assert np.array_equal(image[120:], np.full((360, 640, 3), 255, np.uint8))  # the rest untouched
+    # The bar: 1, 2 or 5 x 10^k units, about a sixth of the width at the centre's depth.
+    ppu = framing.pixels_per_unit(480)
+    assert ppu == pytest.approx(240 / (np.tan(np.radians(22.5)) * 10))
+    row = int(np.argmax((box[:, :150].min(axis=2) < 60).sum(axis=1)))
+    length = int((box[row].min(axis=1) < 60).sum())
+    assert 640 / 15 < length < 640 / 3
+
+
+def _row_pixels(chart: np.ndarray, colour) -> np.ndarray:
+    """(y, x) of the pixels of `colour` (BGR, within a few levels)."""
+    return np.argwhere(np.all(np.abs(chart.astype(int) - np.array(colour)) <= 6, axis=2))
+
+
+def test_focal_chart_bars_on_a_log_axis() -> None:
+    """The 1 sigma bar is half as long as the 2 sigma line on a log axis, both centred on focal_init;
+    each image's colour is its status's; an image the pairs could not tell is a ring at COLMAP's guess."""
+    rows = [FocalRow("a.jpg", "ok", 1000.0, 0.2, 1200.0, focal_final=1000.0),
+            FocalRow("b.jpg", "weak", 2000.0, 0.4, 1200.0),
+            FocalRow("c.jpg", "unidentifiable", None, None, 1200.0, focal_final=900.0)]
+    chart = focal_chart(rows)
+    assert chart.shape[1] == 1100 and chart.shape[0] < 300
+    green, orange, grey = (_row_pixels(chart, STATUS_COLOURS[k]) for k in ("ok", "weak", "unidentifiable"))
+    green, orange, grey = (p[p[:, 1] > 250] for p in (green, orange, grey))  # the plot, not the legend
+    ya, yb = int(np.median(green[:, 0])), int(np.median(orange[:, 0]))
+    assert yb > ya  # one row per image, by name
+
+    def extent(pixels, dy):
+        xs = pixels[np.abs(pixels[:, 0] - (ya if pixels is green else yb)) == dy][:, 1]
+        return xs.min(), xs.max()
+
+    (thin_lo, thin_hi), (thick_lo, thick_hi) = extent(green, 0), extent(green, 2)
+    assert (thin_hi - thin_lo) / (thick_hi - thick_lo) == pytest.approx(2.0, rel=0.08)
+    assert (thin_hi + thin_lo) / 2 == pytest.approx((thick_hi + thick_lo) / 2, abs=3)
+    # The weak image's 1 sigma bar spans twice the log range of the ok one's (sigma 0.4 against 0.2).
+    b_lo, b_hi = extent(orange, 2)
+    assert (b_hi - b_lo) / (thick_hi - thick_lo) == pytest.approx(2.0, rel=0.08)
+    assert len(grey) > 10  # the ring of c.jpg
+    black = np.argwhere(chart.max(axis=2) < 40)
+    black = black[black[:, 1] > 250]
+    assert len(black[black[:, 0] > yb + 5]) > 10  # c.jpg's focal after mapping
+    # a.jpg's focal after mapping, equal to its focal before, sits on the bars' centre
+    diamond = black[np.abs(black[:, 0] - ya) <= 1][:, 1]
+    assert np.median(diamond) == pytest.approx((thin_hi + thin_lo) / 2, abs=2)
+
+
+def test_focal_chart_of_many_images_stays_bounded(tmp_path) -> None:
+    rows = [FocalRow(f"img{i:04d}.jpg", "ok" if i % 3 else "unidentifiable", 900.0 + i, 0.05, 1200.0, 950.0 + i)
+            for i in range(1500)]
+    path = draw_focals(rows, tmp_path / "focals.png")
+    image = cv2.imread(str(path))
+    assert image is not None and image.shape[0] <= 3200
+    assert draw_focals([], tmp_path / "none.png") is None and not (tmp_path / "none.png").exists()

@@ -19,11 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from colmap_hartley import files, workers
-from colmap_hartley.export.view import choose_view, drawable_points, frustum_lines
+from colmap_hartley.export.view import Framing, choose_view, drawable_points, frustum_lines
 from colmap_hartley.solver import geometry
 from colmap_hartley.validation import check_fields
 
-__all__ = ["BACKENDS", "REPLY_PREFIX", "ExportOptions", "child_main", "draw_caption", "render_files", "tile_pngs"]
+__all__ = ["BACKENDS", "REPLY_PREFIX", "ExportOptions", "child_main", "draw_caption", "draw_legend", "render_files",
+           "tile_pngs"]
 
 BACKENDS = ("filament", "legacy")
 _BACKGROUND = (1.0, 1.0, 1.0)
@@ -58,10 +59,13 @@ class Filament:
         self.o3d, self.width, self.height = o3d, width, height
         self.renderer = o3d.visualization.rendering.OffscreenRenderer(width, height)
 
-    def render(self, points: np.ndarray, colours: np.ndarray, cameras: list[dict]) -> np.ndarray:
+    def render(self, points: np.ndarray, colours: np.ndarray, cameras: list[dict],
+               reserve: float = 0.0) -> tuple[np.ndarray, Framing]:
         o3d, width, height = self.o3d, self.width, self.height
         rendering = o3d.visualization.rendering
-        view, frustum_depth = choose_view(points, cameras, width / height)
+        framing = choose_view(points, cameras, width / height, reserve)
+        view, frustum_depth = framing.view, framing.frustum_depth
+        cameras = [cameras[i] for i in framing.shown]
         points, colours = drawable_points(points, colours)
         scene = self.renderer.scene
         scene.clear_geometry()
@@ -90,23 +94,25 @@ class Filament:
             view.vertical_fov_deg, width / height, view.near, view.far, rendering.Camera.FovType.Vertical
         )
         camera.look_at(view.target, view.eye, view.up)
-        return np.asarray(self.renderer.render_to_image())[:, :, :3].copy()
+        return np.asarray(self.renderer.render_to_image())[:, :, :3].copy(), framing
 
 
 def _render_filament(
-    points: np.ndarray, colours: np.ndarray, cameras: list[dict], width: int, height: int
-) -> np.ndarray:
+    points: np.ndarray, colours: np.ndarray, cameras: list[dict], width: int, height: int, reserve: float = 0.0
+) -> tuple[np.ndarray, Framing]:
     """Render with open3d's OffscreenRenderer (Filament). May abort the process: child only."""
-    return Filament(width, height).render(points, colours, cameras)
+    return Filament(width, height).render(points, colours, cameras, reserve)
 
 
 def _render_legacy(
-    points: np.ndarray, colours: np.ndarray, cameras: list[dict], width: int, height: int
-) -> np.ndarray:
+    points: np.ndarray, colours: np.ndarray, cameras: list[dict], width: int, height: int, reserve: float = 0.0
+) -> tuple[np.ndarray, Framing]:
     """Render with the legacy Visualizer in an invisible window (falls back to Mesa EGL by itself)."""
     import open3d as o3d
 
-    view, frustum_depth = choose_view(points, cameras, width / height)
+    framing = choose_view(points, cameras, width / height, reserve)
+    view, frustum_depth = framing.view, framing.frustum_depth
+    cameras = [cameras[i] for i in framing.shown]
     points, colours = drawable_points(points, colours)
     vis = o3d.visualization.Visualizer()
     if not vis.create_window(width=width, height=height, visible=False):
@@ -147,7 +153,61 @@ def _render_legacy(
         buffer = np.asarray(vis.capture_screen_float_buffer(do_render=True))
     finally:
         vis.destroy_window()
-    return (np.clip(buffer, 0, 1) * 255 + 0.5).astype(np.uint8)
+    return (np.clip(buffer, 0, 1) * 255 + 0.5).astype(np.uint8), framing
+
+
+def _text_scale(width: int) -> tuple[float, int]:
+    """The captions' and the legend's font scale and line step for a picture `width` pixels wide."""
+    scale = max(0.35, min(0.6, width / 2200))
+    return scale, int(round(38 * scale))
+
+
+def _band(width: int, lines: int) -> int:
+    """Pixels of a text band of `lines` lines."""
+    step = _text_scale(width)[1]
+    return step * lines + step // 2 if lines else 0
+
+
+def _scale_bar(pixels_per_unit: float, width: int) -> tuple[float, int]:
+    """A round length (1, 2 or 5 x 10^k model units) drawn about a sixth of the picture wide, and its pixels."""
+    want = width / 6 / max(pixels_per_unit, 1e-12)
+    units = max((m * 10.0 ** np.floor(np.log10(want)) for m in (1, 2, 5, 10)), key=lambda u: (u <= want, u))
+    return float(units), int(round(units * pixels_per_unit))
+
+
+def draw_legend(image: np.ndarray, framing: Framing, *, num_points: int) -> np.ndarray:
+    """What the colours and frusta mean, how many cameras are drawn or beyond the picture, and a scale
+    bar (at the depth of the picture's centre), on a light box at the top left of the RGB `image`."""
+    import cv2
+
+    h, w = image.shape[:2]
+    scale, step = _text_scale(w)
+    units, bar = _scale_bar(framing.pixels_per_unit(h), w)
+    cams = f"camera (apex at its centre): {len(framing.shown)} drawn"
+    if framing.hidden:
+        cams += f", {framing.hidden} farther off not drawn"
+    lines = [cams, f"3D point in its photo's colour: {num_points}",
+             f"{units:g} model unit{'' if units == 1 else 's'} at the centre (COLMAP's scale is arbitrary)"]
+    icon = int(round(2.2 * step))
+    width = icon + 12 + max(cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] for t in lines)
+    width = max(width, min(bar, w // 3) + 12)
+    out = image.copy()
+    box = out[6:14 + step * len(lines) + step // 2, 6:min(w, 18 + width)]
+    box[:] = (0.25 * box + 0.75 * 255).astype(np.uint8)
+    red = tuple(int(255 * c) for c in _FRUSTUM_COLOUR)
+    y = 10 + step
+    x = 14
+    apex, base = (x, y - step // 3), [(x + icon - 4, y - step // 2 - 3), (x + icon - 4, y + 1)]
+    for p in base:
+        cv2.line(out, apex, p, red, 1, cv2.LINE_AA)
+    cv2.line(out, base[0], base[1], red, 1, cv2.LINE_AA)
+    cv2.circle(out, (x + icon // 2, y + step - step // 3), max(2, step // 6), (120, 110, 90), -1, cv2.LINE_AA)
+    y_bar = y + 2 * step - step // 3
+    cv2.line(out, (x, y_bar), (x + min(bar, w // 3), y_bar), (0, 0, 0), 2, cv2.LINE_AA)
+    for k, text in enumerate(lines):
+        tx = x + icon + 8 if k < 2 else x + min(bar, w // 3) + 8
+        cv2.putText(out, text, (tx, y + k * step), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return out
 
 
 def draw_caption(image: np.ndarray, lines: list[str]) -> np.ndarray:
@@ -158,9 +218,8 @@ def draw_caption(image: np.ndarray, lines: list[str]) -> np.ndarray:
     if not lines:
         return image
     h, w = image.shape[:2]
-    scale = max(0.35, min(0.6, w / 2200))
-    step = int(round(38 * scale))
-    band = min(h, step * len(lines) + step // 2)
+    scale, step = _text_scale(w)
+    band = min(h, _band(w, len(lines)))
     out = image.copy()
     out[h - band:] = (0.25 * out[h - band:] + 0.75 * 255).astype(np.uint8)
     for k, line in enumerate(lines):
@@ -206,14 +265,16 @@ def render_files(
     points = np.asarray(pcd.points, float)
     colours = np.asarray(pcd.colors, float) if pcd.has_colors() else np.full((len(points), 3), 0.3)
     cameras = json.loads(Path(cameras_path).read_text())
+    caption = list(caption)
+    reserve = max(_band(width, 3) + 14, _band(width, len(caption))) / height  # the legend's and the caption's
     if renderer is not None:
-        image = renderer.render(points, colours, cameras)
+        image, framing = renderer.render(points, colours, cameras, reserve)
     else:
-        image = {"filament": _render_filament, "legacy": _render_legacy}[backend](points, colours, cameras,
-                                                                                  width, height)
+        draw = {"filament": _render_filament, "legacy": _render_legacy}[backend]
+        image, framing = draw(points, colours, cameras, width, height, reserve)
     if image.shape[:2] != (height, width):
         raise RuntimeError(f"{backend} returned an image of shape {image.shape}, expected {(height, width)}")
-    image = draw_caption(image, list(caption))
+    image = draw_legend(draw_caption(image, caption), framing, num_points=len(points))
     # Encoded in memory: cv2.imwrite aborts the process (libpng) when the disk fills up.
     ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if not ok:

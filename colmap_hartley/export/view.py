@@ -15,12 +15,17 @@ import numpy as np
 if TYPE_CHECKING:  # the rendering child process must not pay for importing pycolmap
     import pycolmap
 
-__all__ = ["View", "camera_records", "choose_view", "drawable_points", "frustum_lines"]
+__all__ = ["Framing", "View", "camera_records", "choose_view", "drawable_points", "frustum_lines"]
 
 _VERTICAL_FOV_DEG = 45.0
 # The view looks down on the scene from this far above the horizon (a floor plan shows the layout).
 _ELEVATION_DEG = 45.0
 _MARGIN = 1.08  # room around the framed things
+_POINT_QUANTILE = 98.0  # the points' robust extent: 2 % may fall outside each edge of the picture
+# Cameras are framed with the points while the points still fill a third of the picture (a ring of
+# cameras 2.5 radii out needs 2.3); photos taken from far off (an internet collection: 4.6 and more)
+# would shrink the points to a speck: they are counted, not drawn (docs/measurements.md, "Export").
+_MAX_ZOOM_OUT = 3.0
 
 
 @dataclass(frozen=True)
@@ -88,9 +93,9 @@ def _view_axes(centres: np.ndarray, axes: np.ndarray, ups: np.ndarray, target: n
     if np.linalg.norm(up) < 1e-6:
         up = np.array([0.0, 0.0, 1.0])
     up /= np.linalg.norm(up)
-    # "Behind the cameras": from the points towards the cameras' mean centre; for a ring of cameras that
-    # mean sits at the points, so use the reversed mean viewing direction, and failing that anything.
-    back = centres.mean(axis=0) - target if len(centres) else np.zeros(3)
+    # "Behind the cameras": from the points towards the cameras' median centre; for a ring of cameras that
+    # median sits at the points, so use the reversed mean viewing direction, and failing that anything.
+    back = np.median(centres, axis=0) - target if len(centres) else np.zeros(3)  # far-off cameras barely move it
     if np.linalg.norm(back) < 0.1 * extent and len(axes):
         back = -axes.mean(axis=0)
     back = back - (back @ up) * up  # horizontal part; the elevation is added below
@@ -104,11 +109,26 @@ def _view_axes(centres: np.ndarray, axes: np.ndarray, ups: np.ndarray, target: n
     return to_eye, right, np.cross(right, forward)
 
 
-def choose_view(points: np.ndarray, cameras: list[dict], aspect: float) -> tuple[View, float]:
-    """A viewpoint behind and above the cameras looking at the points' robust centre, framing them.
+@dataclass(frozen=True)
+class Framing:
+    """`choose_view`'s answer: the view, the frustum depth to draw, and which cameras the picture holds."""
 
-    Returns the view and the frustum depth to draw (a fraction of the scene's size).
-    """
+    view: View
+    frustum_depth: float
+    shown: list[int]  # indices (into the cameras given) of the cameras inside the picture, drawn
+    hidden: int  # cameras outside it (far from the points), counted in the legend
+
+    def pixels_per_unit(self, height: int) -> float:
+        """Picture pixels per world unit at the target's depth (the scale bar's)."""
+        distance = float(np.linalg.norm(self.view.eye - self.view.target))
+        return (height / 2) / (np.tan(np.radians(self.view.vertical_fov_deg) / 2) * max(distance, 1e-12))
+
+
+def choose_view(points: np.ndarray, cameras: list[dict], aspect: float, reserve: float = 0.0) -> Framing:
+    """A viewpoint behind and above the cameras looking at the points, framing their robust extent
+    (2-98 % on screen) and the cameras that fit without shrinking the points below 1 / `_MAX_ZOOM_OUT`
+    of the picture (the nearest first); the other cameras are counted, not drawn. `reserve`: the fraction of the height
+    kept free at the top and at the bottom (for the legend and the caption)."""
     centres = np.array([-np.asarray(c["R"]).T @ np.asarray(c["t"]) for c in cameras]).reshape(-1, 3)
     axes = np.array([np.asarray(c["R"])[2] for c in cameras]).reshape(-1, 3)  # viewing directions
     ups = np.array([-np.asarray(c["R"])[1] for c in cameras]).reshape(-1, 3)  # image up, in the world
@@ -119,39 +139,81 @@ def choose_view(points: np.ndarray, cameras: list[dict], aspect: float) -> tuple
         target, radius = centres.mean(axis=0), 1.0
     else:
         target, radius = np.zeros(3), 1.0
-    # Scene size: the robust point cloud and the cameras together.
-    extent = max(radius, float(np.max(np.linalg.norm(centres - target, axis=1), initial=0.0)), 1e-6)
+    spread = float(np.median(np.linalg.norm(centres - target, axis=1))) if len(centres) else 0.0
+    extent = max(radius, spread, 1e-6)
     frustum_depth = 0.08 * extent
     to_eye, right, screen_up = _view_axes(centres, axes, ups, target, extent)
-
+    fill = max(1.0 - 2.0 * reserve, 0.2)
+    tan_y = np.tan(np.radians(_VERTICAL_FOV_DEG) / 2) * fill
+    screen, tans = (right, screen_up), (tan_y * aspect, tan_y)
+    corners, _ = frustum_lines(cameras, frustum_depth)
+    corners = corners.reshape(len(cameras), 5, 3) - target
+    chosen = _cameras_that_fit(points - target, corners, to_eye, screen, tans, extent)
     groups = []  # (offsets (N, 3), quantile): points may leave a few out, cameras may not
     if len(points):
-        groups.append((points - target, 97.5))
-    if len(centres):
-        corners, _ = frustum_lines(cameras, frustum_depth)
-        groups.append((corners - target, 100.0))
-    distance, shift = _frame(groups, to_eye, (right, screen_up), aspect, extent)
-    target = target + shift[0] * right + shift[1] * screen_up
-    eye = target + distance * to_eye
-    view = View(
-        eye=eye,
-        target=target,
-        up=screen_up,
-        vertical_fov_deg=_VERTICAL_FOV_DEG,
-        near=distance * 1e-3,
-        far=distance * 10 + 10 * extent,
-    )
-    return view, frustum_depth
+        groups.append((points - target, _POINT_QUANTILE))
+    if len(chosen):
+        groups.append((corners[chosen].reshape(-1, 3), 100.0))
+    distance, shift = _frame(groups, to_eye, screen, aspect, extent, fill)
+    centre = target + shift[0] * right + shift[1] * screen_up
+    farthest = float(np.max(np.linalg.norm(centres - centre, axis=1), initial=extent))
+    view = View(eye=centre + distance * to_eye, target=centre, up=screen_up, vertical_fov_deg=_VERTICAL_FOV_DEG,
+                near=distance * 1e-3, far=distance * 10 + 10 * farthest)
+    shown = sorted(set(chosen.tolist()) | {i for i in range(len(cameras))
+                                           if _inside(view, corners[i] + target, aspect, fill)})
+    return Framing(view, frustum_depth, shown, len(cameras) - len(shown))
+
+
+def _screen_extremes(q: np.ndarray, to_eye: np.ndarray, axis: np.ndarray, tan: float) -> np.ndarray:
+    """Per offset (the rows of `q`) the two values c +- a / tan (c along `to_eye`, a along the screen
+    `axis`) whose maxima give the framing distance (`_frame`), in a last axis of 2."""
+    c, a = q @ to_eye, _MARGIN * (q @ axis)
+    return np.stack([c + a / tan, c - a / tan], axis=-1)
+
+
+def _cameras_that_fit(points: np.ndarray, corners: np.ndarray, to_eye: np.ndarray, screen: tuple, tans: tuple,
+                      extent: float) -> np.ndarray:
+    """Indices of the cameras (their frusta's `corners`, [n, 5, 3]) framed with the points: those that
+    need the least room first, as many as keep the eye within `_MAX_ZOOM_OUT` of the points' own
+    framing distance (all of them when there are no points)."""
+    if len(corners) == 0 or len(points) == 0:
+        return np.arange(len(corners))
+    # [2 screen axes, 2 sides]: the points' largest c +- a / tan at their quantile; [n, 2, 2]: each camera's
+    pts = np.stack([np.percentile(_screen_extremes(points, to_eye, ax, t), _POINT_QUANTILE, axis=0)
+                    for ax, t in zip(screen, tans)])
+    cams = np.stack([_screen_extremes(corners, to_eye, ax, t).max(axis=1) for ax, t in zip(screen, tans)], axis=1)
+
+    def distance(ext: np.ndarray) -> np.ndarray:  # `_frame`'s closed form
+        return np.maximum(ext.sum(axis=-1).max(axis=-1) / 2, 1e-6 * extent)
+
+    order = np.argsort(distance(np.maximum(cams, pts)), kind="stable")
+    prefix = np.maximum.accumulate(np.maximum(cams[order], pts), axis=0)  # the points with the first k cameras
+    fits = distance(prefix) <= _MAX_ZOOM_OUT * distance(pts)
+    return np.sort(order[:int(fits.sum())])  # `fits` is True, then False: the prefixes only grow
+
+
+def _inside(view: View, vertices: np.ndarray, aspect: float, fill: float = 1.0) -> bool:
+    """Whether every one of `vertices` is in front of the view and within its field of view (the
+    middle `fill` of its height)."""
+    forward = view.target - view.eye
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, view.up)
+    q = vertices - view.eye
+    z = q @ forward
+    tan_y = np.tan(np.radians(view.vertical_fov_deg) / 2) * fill
+    slack = 1.0 + 1e-6
+    return bool(np.all(z > 0) and np.all(np.abs(q @ view.up) <= slack * tan_y * z)
+                and np.all(np.abs(q @ right) <= slack * tan_y * aspect * z))
 
 
 def _frame(groups: list[tuple[np.ndarray, float]], to_eye: np.ndarray, screen: tuple[np.ndarray, np.ndarray],
-           aspect: float, extent: float) -> tuple[float, list[float]]:
+           aspect: float, extent: float, fill: float = 1.0) -> tuple[float, list[float]]:
     """The eye's distance along `to_eye` and its shift along the screen axes (right, up) that frame
-    every group of offsets from the target, and centre them on screen."""
+    every group of offsets from the target in the middle `fill` of the picture's height, centred."""
     # Frame with the view direction fixed: an eye at target + s_x right + s_y up + D to_eye sees a point
     # at offset (a, b, c) (right, screen-up, to-eye) iff |a - s_x| <= (D - c) tan_x, and likewise for b.
     # The smallest D and its shift (s_x, s_y) have a closed form in the extreme values of c +- a / tan_x.
-    tan_y = np.tan(np.radians(_VERTICAL_FOV_DEG) / 2)
+    tan_y = np.tan(np.radians(_VERTICAL_FOV_DEG) / 2) * fill
     tan_x = tan_y * aspect
     right, screen_up = screen
 

@@ -167,8 +167,9 @@ def render_png(
 ) -> None:
     """Render the coloured points and every registered camera's frustum to a PNG, offscreen.
 
-    The view looks from behind and above the cameras at the points' robust centre and frames the points
-    (ignoring the farthest 5 %) and all cameras; frusta are drawn at 8 % of the scene's size. Rendering
+    The view looks from behind and above the cameras at the points and frames their robust extent (2 %
+    may fall outside each edge) with the cameras that keep the points at a third of the picture or more; the
+    others are counted in the legend (what the colours and frusta mean, a scale bar), not drawn (`view`). Rendering
     happens in a child process, trying ``backends`` in order; if all fail, a warning is logged and no PNG
     is written. This function never raises because of rendering; a PNG that cannot be written is
     :class:`files.WriteFailed` (nothing partial is left).
