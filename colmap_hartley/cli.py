@@ -166,7 +166,7 @@ def _input(args) -> tuple[Path, Path | None, Path]:
 def run_init(args) -> int:
     from colmap_hartley import pipeline
     from colmap_hartley.options import load_options
-    from colmap_hartley.report import format_summary
+    from colmap_hartley.summary import format_summary
 
     options = load_options(args.config, _overrides(args))
     truth = None
@@ -184,11 +184,11 @@ def run_init(args) -> int:
     else:
         db, image_path, output = _input(args)
     report = pipeline.init(db, image_path=image_path, output=output, options=options,
-                           overwrite=args.overwrite or args.demo, progress=not args.quiet)
+                           overwrite=args.overwrite or args.demo, progress=not args.quiet, options_file=args.config)
     if truth:
         report.truth_focal = truth
         report.write(Path(report.output))
-    print(format_summary(report))
+    print(format_summary(report, verbose=args.verbose))
     if report.registered_images < 2:
         print("colmap-hartley: error: no model could be reconstructed", file=sys.stderr)
         return 1
@@ -198,13 +198,13 @@ def run_init(args) -> int:
 def run_calibrate(args) -> int:
     from colmap_hartley import pipeline
     from colmap_hartley.options import load_options
-    from colmap_hartley.report import format_summary
+    from colmap_hartley.summary import format_summary
 
     options = load_options(args.config, _overrides(args))
     db, image_path, output = _input(args)
     report = pipeline.calibrate_only(db, image_path=image_path, output=output, options=options,
-                                     overwrite=args.overwrite, progress=not args.quiet)
-    print(format_summary(report))
+                                     overwrite=args.overwrite, progress=not args.quiet, options_file=args.config)
+    print(format_summary(report, verbose=args.verbose))
     return _finish(report, args)
 
 

@@ -28,7 +28,7 @@ from colmap_hartley.export.worker import RenderWorker
 from colmap_hartley.options import InitOptions, as_dict
 from colmap_hartley.parallel import PairMap, one_blas_thread
 from colmap_hartley.prepare import InitError, check_output, prepare_database, prepare_output
-from colmap_hartley.report import CollectionReport, Report, build_report
+from colmap_hartley.report import CollectionReport, Command, Report, build_report
 from colmap_hartley.timing import PAUSE_AT_ENV, Timings
 
 logger = logging.getLogger(__name__)
@@ -50,6 +50,7 @@ class Run:
     worker: RenderWorker | None  # the renderer, started early
     timings: Timings
     backup: Path | None = None
+    options_file: str | Path | None = None  # the preset the options came from, for the report
 
     @property
     def image_dir(self) -> Path:
@@ -87,14 +88,16 @@ def _scene(run: Run, folder: Path, snap: database.Snapshot, timings: Timings, *,
     with timings.stage("export"):
         summaries = {i: models.model_summary(m) for i, m in result.models.items()}
         report = build_report(database=db_path, backup=None, output=folder, images=images, lens=lens_result,
-                              seed=seed, model_summaries=summaries, options=as_dict(options), selection=chosen)
+                              seed=seed, model_summaries=summaries, options=as_dict(options), selection=chosen,
+                              command=Command.INIT if run.reconstruct else Command.CALIBRATE,
+                              options_file=run.options_file)
         if result.best is not None:
             report.export = stages.export_model(result.best, folder, options, caption(result.best), run.worker)
     return report
 
 
 def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bool, progress: bool, *,
-         reconstruct: bool) -> Report | CollectionReport:
+         reconstruct: bool, options_file: str | Path | None = None) -> Report | CollectionReport:
     options = options or InitOptions()
     db_path, output = Path(db_path), Path(output)
     image_path = Path(image_path) if image_path is not None else None
@@ -107,7 +110,7 @@ def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bo
     worker = RenderWorker(options.export.width, options.export.height) \
         if reconstruct and options.export.render else None
     run = Run(db_path, image_path, output, options, progress, reconstruct, PairMap(options.num_threads), worker,
-              timings, backup)
+              timings, backup, options_file)
     try:
         with one_blas_thread():  # numpy's work here is small matrices (see parallel.one_blas_thread)
             return _stages(run)
@@ -119,10 +122,10 @@ def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bo
 
 def _stages(run: Run) -> Report | CollectionReport:
     db_path, options, timings = run.db_path, run.options, run.timings
-    matched = None
+    matched, skipped = None, {}
     if run.image_path is not None:
         with timings.stage("extract"):
-            stages.extract_features(db_path, run.image_path, options, run.progress)
+            skipped = stages.extract_features(db_path, run.image_path, options, run.progress).skipped
         with timings.stage("match"):
             matched = stages.match_images(db_path, options, run.progress)
     with timings.stage("read"):
@@ -157,7 +160,7 @@ def _stages(run: Run) -> Report | CollectionReport:
         report.backup = None if run.backup is None else str(run.backup)
         report.matching = None if matched is None else matched.to_json()
         if num_scenes == 1:
-            report.split = groups
+            report.split, report.skipped = groups, skipped
             timings.set_on(report)
             report.write(run.output)
             return report
@@ -165,18 +168,20 @@ def _stages(run: Run) -> Report | CollectionReport:
         scene_timings.set_on(report)
         report.write(folder)
         reports.append(report)
-    return _collection(run, groups, reports, failures, matched)
+    return _collection(run, groups, reports, failures, matched, skipped)
 
 
 def _collection(run: Run, groups, reports: list[Report | None], failures: dict[int, str],
-                matched) -> CollectionReport:
+                matched, skipped: dict[str, str]) -> CollectionReport:
     """The report of a collection of several scenes, and the overview of their pictures."""
     if not any(reports):
         raise InitError("no scene gives a model: " + "; ".join(f"scene {i}: {w}" for i, w in failures.items()))
     collection = CollectionReport(database=str(run.db_path), backup=None if run.backup is None else str(run.backup),
                                   output=str(run.output), split=groups, scenes=reports, failures=failures,
                                   matching=None if matched is None else matched.to_json(),
-                                  options=as_dict(run.options))
+                                  options=as_dict(run.options), skipped=skipped,
+                                  command=Command.INIT if run.reconstruct else Command.CALIBRATE,
+                                  options_file=None if run.options_file is None else str(run.options_file))
     pngs = [Path(r.export["png"]) for r in reports if r is not None and (r.export or {}).get("png")]
     if pngs:
         overview = tile_pngs(pngs, run.output / "scenes.png")
@@ -187,16 +192,19 @@ def _collection(run: Run, groups, reports: list[Report | None], failures: dict[i
 
 
 def init(db_path: str | Path, *, image_path: str | Path | None = None, output: str | Path = "hartley",
-         options: InitOptions | None = None, overwrite: bool = False, progress: bool = True
-         ) -> Report | CollectionReport:
+         options: InitOptions | None = None, overwrite: bool = False, progress: bool = True,
+         options_file: str | Path | None = None) -> Report | CollectionReport:
     """Run the whole stage; returns the report (also written to OUTPUT/report.json): a `Report` when
-    the images make one scene, else a `CollectionReport` over the scenes (each in OUTPUT/scene<i>)."""
-    return _run(db_path, image_path, output, options, overwrite, progress, reconstruct=True)
+    the images make one scene, else a `CollectionReport` over the scenes (each in OUTPUT/scene<i>).
+    `options_file`: the preset `options` were read from, named in the report."""
+    return _run(db_path, image_path, output, options, overwrite, progress, reconstruct=True,
+                options_file=options_file)
 
 
 def calibrate_only(db_path: str | Path, *, image_path: str | Path | None = None, output: str | Path = "hartley",
-                   options: InitOptions | None = None, overwrite: bool = False, progress: bool = True
-                   ) -> Report | CollectionReport:
+                   options: InitOptions | None = None, overwrite: bool = False, progress: bool = True,
+                   options_file: str | Path | None = None) -> Report | CollectionReport:
     """The stages up to writing the focal lengths (and shared cameras) into the database, and the
     report: for COLMAP's or GLOMAP's own mapper, or hloc, to continue from the database."""
-    return _run(db_path, image_path, output, options, overwrite, progress, reconstruct=False)
+    return _run(db_path, image_path, output, options, overwrite, progress, reconstruct=False,
+                options_file=options_file)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from colmap_hartley import files
 from colmap_hartley.colmap import database, features
-from colmap_hartley.report import REPORT_NAME
+from colmap_hartley.report import FOCALS_NAME, PAIRS_NAME, REPORT_NAME
 
 logger = logging.getLogger("colmap_hartley.pipeline")
 
@@ -45,7 +45,7 @@ def prepare_output(output: Path, overwrite: bool) -> None:
             if child.is_dir() and (child.name in ("init", "sparse") or child.name.startswith("sparse-try")
                                    or re.fullmatch(r"scene\d+", child.name)):
                 shutil.rmtree(child)
-            elif child.is_file() and child.name in ("points.ply", "points.png", "scenes.png"):
+            elif child.is_file() and child.name in ("points.ply", "points.png", "scenes.png", PAIRS_NAME, FOCALS_NAME):
                 child.unlink()
         files.remove_stale_temporaries(output)
     files.make_dirs(output, what="the output folder")

@@ -1,10 +1,13 @@
-"""The report of a run: typed, built from the stages' results, written as OUTPUT/report.json.
+"""The report of a run: typed, built from the stages' results, written as OUTPUT/report.json (with the
+per-pair diagnostics in OUTPUT/pairs.json and the focal lengths' chart OUTPUT/focals.png).
 
 Consumers read the `Report`'s fields (enums for statuses); `Report.to_json()` gives the dictionary
-written to report.json, whose keys and values are stable for scripts: per image ``focal_init``,
-``focal_status`` (the status as a sentence), ``focal_sigma``, ``focal_final``; per pair inliers,
-conditioning, status, f1, f2; the initial pair and why; models, registered images; options and
-stage timings.
+written to report.json: first a ``summary`` (versions, command, options file, counts, statuses,
+skipped files, where the outputs are), then per image ``focal_init``, ``focal_status`` (a code:
+`statuses.status_code`) and ``focal_detail`` (the sentence), ``focal_sigma``, ``focal_final``; the
+initial pair and why; models, registered images; options and stage timings. `Report.pairs_json()`
+gives pairs.json: per pair inliers, conditioning, status code and detail, f1, f2. Pairs grow with the
+square of the images (45 pairs are 27 KB for 10 images): in their own file, report.json stays readable.
 """
 
 from __future__ import annotations
@@ -12,32 +15,57 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
-from colmap_hartley import files
+import pycolmap
+
+from colmap_hartley import __version__, files
 from colmap_hartley.calibrate.camera_sharing import SharingDecision
 from colmap_hartley.calibrate.distortion_pair import PairDistortion
 from colmap_hartley.calibrate.focal_lengths import FocalStatus
 from colmap_hartley.calibrate.pair_focals import PairEstimate, PairStatus
 from colmap_hartley.calibrate.principal import PrincipalPointPrior
 from colmap_hartley.calibrate.stage import ImageLens, LensCalibration, LensSharingDecision
+from colmap_hartley.colmap.conventions import default_focal
 from colmap_hartley.colmap.models import ModelSummary, RegisteredImage
+from colmap_hartley.export.focals import FocalRow, draw_focals
 from colmap_hartley.initial_pair import SeedChoice
 from colmap_hartley.scenes import SceneSplit
 from colmap_hartley.selection.decisions import DecisionKind
 from colmap_hartley.selection.principal_points import CameraVerdict
 from colmap_hartley.selection.stage import Selection
-from colmap_hartley.statuses import describe
+from colmap_hartley.statuses import status_code
 
-__all__ = ["CollectionReport", "ImageSummary", "PairSummary", "Report", "build_report", "format_summary",
-           "write_json"]
+__all__ = ["FOCALS_NAME", "PAIRS_NAME", "REPORT_NAME", "TRUSTED", "CollectionReport", "Command", "ImageSummary",
+           "PairSummary", "Report", "build_report", "write_json"]
 
 REPORT_NAME = "report.json"
+PAIRS_NAME = "pairs.json"
+FOCALS_NAME = "focals.png"
+# The focal lengths a user may take as they are: backed by pairs, by the image's camera group, or the user's own.
+TRUSTED = (FocalStatus.OK, FocalStatus.SHARED, FocalStatus.PRIOR)
+
+
+class Command(StrEnum):
+    INIT = "init"  # calibration, then a model
+    CALIBRATE = "calibrate"  # calibration into the database only: no model
+
+
+def _counts(codes) -> dict[str, int]:
+    """How often each code occurs, the most frequent first."""
+    out: dict[str, int] = {}
+    for c in codes:
+        out[c] = out.get(c, 0) + 1
+    return dict(sorted(out.items(), key=lambda kv: (-kv[1], kv[0])))
 
 
 def _fin(v, digits: int):
     """A finite float rounded for the report, else None."""
     return None if v is None or not math.isfinite(v) else round(float(v), digits)
+
+
+NOT_ESTIMATED = "not_estimated"  # the lens and distortion codes when nothing was estimated
 
 
 @dataclass
@@ -60,18 +88,20 @@ class ImageSummary:
 
     def to_json(self) -> dict:
         out = {"camera_id": self.camera_id, "width": self.width, "height": self.height,
-               "focal_init": _fin(self.focal_init, 3), "focal_status": describe(self.focal_status, self.focal_detail),
+               "focal_init": _fin(self.focal_init, 3), "focal_status": status_code(self.focal_status),
+               "focal_detail": self.focal_detail,
                "focal_sigma": _fin(self.focal_sigma, 5), "focal_sigma_noise": _fin(self.focal_sigma_noise, 5),
                "focal_pairs": self.focal_pairs, "focal_final": _fin(self.focal_final, 3),
                "registered": self.registered}
         lens = self.lens
         out.update({"k1_init": None if lens is None else _fin(lens.k1, 5),
                     "k1_sigma": None if lens is None else _fin(lens.k1_sigma, 5),
-                    "k1_status": "not estimated" if lens is None else lens.status_text})
+                    "k1_status": NOT_ESTIMATED if lens is None else status_code(lens.status),
+                    "k1_detail": "" if lens is None else lens.detail})
         pp = self.principal_point
         if pp is not None:
             out.update({"pp_init": [round(v, 3) for v in pp.centre], "pp_sigma": [round(v, 3) for v in pp.sigma_px],
-                        "pp_source": pp.source.value, "pp_status": pp.reason})
+                        "pp_source": status_code(pp.source), "pp_detail": pp.reason})
         fin = self.final
         out.update({"pp_final": None if fin is None else [round(v, 3) for v in fin.pp],
                     "k1_final": None if fin is None else _fin(fin.k1, 5),
@@ -93,7 +123,8 @@ class PairSummary:
 
     def to_json(self) -> dict:
         e = self.estimate
-        return {"image1": e.name1, "image2": e.name2, "inliers": e.num_inliers, "status": e.status_text,
+        return {"image1": e.name1, "image2": e.name2, "inliers": e.num_inliers, "status": status_code(e.status),
+                "detail": e.detail,
                 "conditioning": _fin(e.conditioning, 6), "f1": _fin(e.f1, 6), "f2": _fin(e.f2, 6),
                 "sigma1": _fin(e.sigma1, 6), "sigma2": _fin(e.sigma2, 6),
                 "resample_ok_fraction": round(e.ok_fraction, 3),
@@ -104,12 +135,18 @@ class PairSummary:
     def _distortion_json(self) -> dict:
         d = self.distortion
         if d is None:
-            return {"kappa1": None, "kappa2": None, "distortion_status": "not estimated"}
-        return {"kappa1": _fin(d.kappa[0], 5), "kappa2": _fin(d.kappa[1], 5), "distortion_status": d.status_text}
+            return {"kappa1": None, "kappa2": None, "distortion_status": NOT_ESTIMATED, "distortion_detail": ""}
+        return {"kappa1": _fin(d.kappa[0], 5), "kappa2": _fin(d.kappa[1], 5),
+                "distortion_status": status_code(d.status), "distortion_detail": d.detail}
 
 
 _SEED_WHY = ("the best score (points x angle^2 x (1 - homography ratio), halved for each unknown focal) "
              "among the pairs with the most inliers")
+
+
+def _versions(command: Command, options_file: str | None) -> dict:
+    return {"colmap_hartley_version": __version__, "pycolmap_version": pycolmap.__version__,
+            "command": command.value, "options_file": options_file}
 
 
 @dataclass
@@ -129,7 +166,12 @@ class Report:
     points3D: int
     mean_reprojection_error: float | None
     options: dict
+    command: Command = Command.INIT
+    model_index: int | None = None  # the largest model, OUTPUT/sparse/<i>; None: no model was made
+    options_file: str | None = None  # the preset the options came from (None: the defaults)
+    skipped: dict[str, str] = field(default_factory=dict)  # image files not used, and why
     export: dict | None = None  # files written by the export stage
+    focals_png: str | None = None  # OUTPUT/focals.png once written
     timings_s: dict[str, float] = field(default_factory=dict)  # wall clock per stage
     cpu_s: dict[str, float] = field(default_factory=dict)  # process CPU time (all threads) per stage
     truth_focal: dict[str, float] | None = None  # the demo's true focal lengths
@@ -143,21 +185,58 @@ class Report:
         """Whether any image got a focal length from the images (not only COLMAP's guess)."""
         return any(im.focal_init is not None for im in self.images.values())
 
+    @property
+    def made_model(self) -> bool:
+        return self.model_index is not None
+
+    @property
+    def model_path(self) -> str | None:
+        return None if self.model_index is None else str(Path(self.output) / "sparse" / str(self.model_index))
+
+    @property
+    def trusted_focals(self) -> int:
+        """Images whose focal length before mapping may be taken as it is (`TRUSTED`)."""
+        return sum(im.focal_status in TRUSTED for im in self.images.values())
+
+    def outputs(self) -> dict:
+        """Where every output of the run is (None: not written)."""
+        out, exp = Path(self.output), self.export or {}
+        return {"folder": self.output, "database": self.database, "backup": self.backup,
+                "report": str(out / REPORT_NAME), "pairs": str(out / PAIRS_NAME), "model": self.model_path,
+                "points_ply": exp.get("ply"), "points_png": exp.get("png"), "focals_png": self.focals_png}
+
+    def summary(self) -> dict:
+        """report.json's first entry: what a user or a script reads first."""
+        made = self.made_model
+        return {**_versions(self.command, self.options_file),
+                "images": self.num_images, "model": self.model_path,
+                "registered": self.registered_images if made else None, "points": self.points3D if made else None,
+                "mean_reprojection_error": _fin(self.mean_reprojection_error, 4) if made else None,
+                "trusted_focal": self.trusted_focals,
+                "focal_status": _counts(status_code(im.focal_status) for im in self.images.values()),
+                "pair_status": _counts(status_code(p.status) for p in self.pairs),
+                "skipped": self.skipped, "left_out": {} if self.split is None else self.split.left_out,
+                "outputs": self.outputs()}
+
     def to_json(self) -> dict:
         s = self.seed.seed
         out = {
-            "database": self.database, "backup": self.backup, "output": self.output,
+            "summary": self.summary(),
             "images": {n: im.to_json() for n, im in self.images.items()},
-            "pairs": [p.to_json() for p in self.pairs],
-            "camera_sharing": [d.text for d in self.camera_sharing],
-            "lens_sharing": [d.text for d in self.lens_sharing],
+            "database": self.database, "backup": self.backup, "output": self.output,
+            "pairs_file": PAIRS_NAME,
+            "camera_sharing": [{"images": d.label, "verdict": status_code(d.verdict), "detail": d.detail}
+                               for d in self.camera_sharing],
+            "lens_sharing": [{"images": d.num_images, "verdict": status_code(d.verdict), "detail": d.text}
+                             for d in self.lens_sharing],
             "camera_groups": self.camera_groups,
             "initial_pair": None if s is None else {
                 "image1": s.name1, "image2": s.name2, "points": len(s.points3D),
                 "median_triangulation_angle_deg": round(s.median_angle_deg, 3),
                 "homography_ratio": round(s.homography_ratio, 3), "why": _SEED_WHY},
-            "initial_pair_candidates": [{"image1": c.name1, "image2": c.name2, "verdict": c.verdict_text,
-                                         "score": round(c.score, 3)} for c in self.seed.candidates[:10]],
+            "initial_pair_candidates": [{"image1": c.name1, "image2": c.name2, "verdict": status_code(c.verdict),
+                                         "detail": c.detail, "score": round(c.score, 3)}
+                                        for c in self.seed.candidates[:10]],
             "models": self.models,
             "registered_images": self.registered_images, "num_images": self.num_images, "points3D": self.points3D,
             "mean_reprojection_error": self.mean_reprojection_error,
@@ -177,9 +256,31 @@ class Report:
             out["truth_focal"] = self.truth_focal
         return out
 
+    def pairs_json(self) -> dict:
+        """pairs.json: every pair's diagnostics."""
+        return {"database": self.database, "pairs": [p.to_json() for p in self.pairs]}
+
+    def focal_rows(self) -> list[FocalRow]:
+        """The rows of focals.png."""
+        truth = self.truth_focal or {}
+        return [FocalRow(n, status_code(im.focal_status), im.focal_init, _fin(im.focal_sigma, 6),
+                         default_focal(im.width, im.height), im.focal_final, truth.get(n))
+                for n, im in self.images.items()]
+
     def write(self, output: Path) -> Path:
-        """OUTPUT/report.json, replaced atomically."""
-        return write_json(Path(output) / REPORT_NAME, self.to_json())
+        """OUTPUT/focals.png, OUTPUT/pairs.json and OUTPUT/report.json (last: it names the others), each
+        replaced whole; the report's path."""
+        output = Path(output)
+        png = draw_focals(self.focal_rows(), output / FOCALS_NAME, title=_chart_title(self))
+        self.focals_png = None if png is None else str(png)
+        write_json(output / PAIRS_NAME, self.pairs_json())
+        return write_json(output / REPORT_NAME, self.to_json())
+
+
+def _chart_title(report: Report) -> str:
+    where = f"scene {report.scene}: " if report.scene is not None else ""
+    after = "and after mapping (the model's)" if report.made_model else "(no model: calibrate)"
+    return f"{where}focal length of each image before mapping (from the pairs) {after}"
 
 
 def _split_json(split: SceneSplit, per_scene: list[dict]) -> dict:
@@ -201,6 +302,9 @@ class CollectionReport:
     failures: dict[int, str]  # scene index -> why it gave no model
     matching: dict | None
     options: dict
+    command: Command = Command.INIT
+    options_file: str | None = None
+    skipped: dict[str, str] = field(default_factory=dict)  # image files not used, and why
     export: dict | None = None
     timings_s: dict[str, float] = field(default_factory=dict)
     cpu_s: dict[str, float] = field(default_factory=dict)
@@ -224,6 +328,29 @@ class CollectionReport:
     def focal_recovered(self) -> bool:
         return any(r.focal_recovered for r in self.scenes if r is not None)
 
+    @property
+    def made_model(self) -> bool:
+        return any(r is not None and r.made_model for r in self.scenes)
+
+    @property
+    def trusted_focals(self) -> int:
+        return sum(r.trusted_focals for r in self.scenes if r is not None)
+
+    def summary(self) -> dict:
+        made = [r for r in self.scenes if r is not None and r.made_model]
+        return {**_versions(self.command, self.options_file),
+                "images": self.num_images, "scenes": len(self.split.scenes),
+                "models": [None if r is None else r.model_path for r in self.scenes],
+                "registered": sum(r.registered_images for r in made) if made else None,
+                "points": sum(r.points3D for r in made) if made else None,
+                "trusted_focal": self.trusted_focals,
+                "focal_status": _counts(status_code(im.focal_status) for im in self.images.values()),
+                "skipped": self.skipped, "left_out": self.split.left_out,
+                "outputs": {"folder": self.output, "database": self.database, "backup": self.backup,
+                            "report": str(Path(self.output) / REPORT_NAME),
+                            "scenes": [str(Path(self.output) / f"scene{i}") for i in range(len(self.scenes))],
+                            "overview_png": (self.export or {}).get("png")}}
+
     def to_json(self) -> dict:
         per_scene = []
         for i, r in enumerate(self.scenes):
@@ -237,8 +364,8 @@ class CollectionReport:
                                                    "mean_reprojection_error", "initial_pair")}})
         images = {n: {"scene": i, **im.to_json()} for i, r in enumerate(self.scenes) if r is not None
                   for n, im in r.images.items()}
-        out = {"database": self.database, "backup": self.backup, "output": self.output, "matching": self.matching,
-               **_split_json(self.split, per_scene), "images": images,
+        out = {"summary": self.summary(), "database": self.database, "backup": self.backup, "output": self.output,
+               "matching": self.matching, **_split_json(self.split, per_scene), "images": images,
                "registered_images": self.registered_images, "num_images": self.num_images,
                "points3D": sum(r.points3D for r in self.scenes if r is not None), "options": self.options}
         if self.export is not None:
@@ -261,7 +388,8 @@ def write_json(path: Path, data) -> Path:
 
 def build_report(*, database: Path, backup: Path | None, output: Path, images: dict, lens: LensCalibration,
                  seed: SeedChoice, model_summaries: dict[int, ModelSummary], options: dict,
-                 selection: Selection | None = None) -> Report:
+                 selection: Selection | None = None, command: Command = Command.INIT,
+                 options_file: str | Path | None = None) -> Report:
     """The report from the stages' results: `images` the database records by name, `lens` the
     calibration stage's, `model_summaries` `models.model_summary` of every model, `selection` the
     model selection after mapping."""
@@ -287,7 +415,8 @@ def build_report(*, database: Path, backup: Path | None, output: Path, images: d
         g = geometry.get((e.name1, e.name2))
         pair_summaries.append(PairSummary(e, g.fit.rms_sampson_px if g else math.nan,
                                           g.homography_ratio if g else math.nan, distortion.get((e.name1, e.name2))))
-    best = max(model_summaries.values(), key=lambda m: m.num_reg_images, default=None)
+    index = max(model_summaries, key=lambda i: model_summaries[i].num_reg_images, default=None)
+    best = None if index is None else model_summaries[index]
     return Report(
         database=str(database), backup=None if backup is None else str(backup), output=str(output),
         images=per_image, pairs=pair_summaries, camera_sharing=list(calibration.sharing), lens_sharing=lens.notes,
@@ -296,76 +425,7 @@ def build_report(*, database: Path, backup: Path | None, output: Path, images: d
         registered_images=0 if best is None else best.num_reg_images, num_images=len(images),
         points3D=0 if best is None else best.num_points3D,
         mean_reprojection_error=None if best is None else best.mean_reprojection_error, options=options,
-        selection=selection)
+        selection=selection, command=command, model_index=index,
+        options_file=None if options_file is None else str(options_file))
 
 
-def _fmt(v, spec="{:.1f}"):
-    return "-" if v is None else spec.format(v)
-
-
-def format_summary(report: Report | CollectionReport) -> str:
-    """The readable account printed at the end of a run (with the demo's truth when it has one)."""
-    if isinstance(report, Report):
-        lines = _scene_lines(report)
-        split = report.split
-    else:
-        lines, split = [], report.split
-        for i, r in enumerate(report.scenes):
-            n = len(split.scenes[i].images)
-            if r is None:
-                lines.append(f"scene {i} ({n} images): no model: {report.failures.get(i)}")
-                continue
-            lines += [f"scene {i} ({n} images, {Path(r.output).name}/):",
-                      *("  " + ln for ln in _scene_lines(r, truth=report.truth_focal))]
-    if split is not None:
-        for name, why in sorted(split.left_out.items()):
-            lines.append(f"left out {name}: {why}")
-        for link in split.rejected_links:
-            lines.append(f"not followed: {link['why']}")
-    lines.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in report.timings_s.items()))
-    if isinstance(report, Report):
-        exp = report.export or {}
-        lines.append(f"wrote {report.output}/sparse/, report.json" + (", points.ply" if exp.get("ply") else "")
-                     + (", points.png" if exp.get("png") else ""))
-    else:
-        lines.append(f"wrote {report.output}/scene<i>/ (sparse/, report.json, points.ply, points.png) and "
-                     f"{report.output}/report.json")
-    if report.backup:
-        lines.append(f"database backup: {report.backup}")
-    return "\n".join(lines)
-
-
-def _scene_lines(report: Report, truth: dict[str, float] | None = None) -> list[str]:
-    truth = truth or report.truth_focal
-    lines = []
-    head = f"{'image':<24} {'focal_init':>10} {'sigma':>6} {'focal_final':>11}  status"
-    if truth:
-        head = (f"{'image':<24} {'true':>8} {'focal_init':>10} {'err':>6} {'sigma':>6} {'focal_final':>11} "
-                f"{'err':>6}  status")
-    lines.append(head)
-    for name, im in sorted(report.images.items()):
-        sig = _fmt(None if _fin(im.focal_sigma, 5) is None else 100 * im.focal_sigma, "{:.1f}%")
-        status = describe(im.focal_status, im.focal_detail) + ("" if im.registered else "; not registered")
-        if truth:
-            f = truth.get(name)
-            e1 = None if (f is None or im.focal_init is None) else 100 * (im.focal_init / f - 1)
-            e2 = None if (f is None or im.focal_final is None) else 100 * (im.focal_final / f - 1)
-            lines.append(f"{name[:24]:<24} {_fmt(f):>8} {_fmt(im.focal_init):>10} {_fmt(e1, '{:+.1f}%'):>6} "
-                         f"{sig:>6} {_fmt(im.focal_final):>11} {_fmt(e2, '{:+.1f}%'):>6}  {status}")
-        else:
-            lines.append(f"{name[:24]:<24} {_fmt(im.focal_init):>10} {sig:>6} {_fmt(im.focal_final):>11}  {status}")
-    counts: dict[str, int] = {}
-    for p in report.pairs:
-        counts[p.status.value] = counts.get(p.status.value, 0) + 1
-    lines.append("pairs: " + ", ".join(f"{n} {k}" for k, n in sorted(counts.items(), key=lambda kv: -kv[1])))
-    for decision in report.camera_sharing:
-        lines.append("cameras: " + decision.text)
-    s = report.seed.seed
-    if s is None:
-        lines.append("initial pair: none of ours fit (see report.json); COLMAP chose its own")
-    else:
-        lines.append(f"initial pair: {s.name1} + {s.name2} ({len(s.points3D)} points, median "
-                     f"triangulation angle {s.median_angle_deg:.1f} deg)")
-    lines.append(f"registered {report.registered_images}/{report.num_images} images, {report.points3D} points, "
-                 f"mean reprojection error {_fmt(report.mean_reprojection_error, '{:.2f}')} px")
-    return lines

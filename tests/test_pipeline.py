@@ -53,9 +53,9 @@ def test_demo_outputs_open_in_pycolmap_and_open3d(demo_run):
     assert len(cloud.points) == rec.num_points3D() > 100 and cloud.has_colors()
     assert (root / "out" / "points.png").stat().st_size > 10_000
     saved = json.loads((root / "out" / "report.json").read_text())
-    for key in ("images", "pairs", "initial_pair", "timings_s", "registered_images", "options"):
+    for key in ("summary", "images", "initial_pair", "timings_s", "registered_images", "options"):
         assert key in saved
-    pair = saved["pairs"][0]
+    pair = json.loads((root / "out" / "pairs.json").read_text())["pairs"][0]
     assert {"inliers", "conditioning", "status", "f1", "f2"} <= set(pair)
 
 
@@ -115,7 +115,7 @@ def test_cli_demo_runs_and_prints_a_summary(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert cli.main(["init", "--demo", "--quiet", "--no_render"]) == 0
     out = capsys.readouterr().out
-    assert "registered 6/6 images" in out and "focal_init" in out
+    assert "model: 6 of 6 images registered" in out and "focal_init" in out
     assert (tmp_path / "hartley-demo" / "report.json").exists()
 
 

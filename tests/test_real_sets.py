@@ -97,7 +97,7 @@ def test_temple_ring_completes_and_reports_degenerate_pairs(matched, tmp_path):
     """Cameras on a ring fixating the object: the optical axes meet, focal-from-F is degenerate."""
     report, db = run(matched, "temple_ring", tmp_path)
     assert report["registered_images"] >= 2
-    statuses = [p["status"] for p in report["pairs"]]
+    statuses = [p["status"] for p in json.loads((tmp_path / "out" / "pairs.json").read_text())["pairs"]]
     assert statuses and all(s != "ok" for s in statuses if s)
     # No focal from a degenerate pair passes as confident.
     for im in report["images"].values():
@@ -132,7 +132,7 @@ def test_two_image_subsets(tmp_path, name):
                                options=load_options(None, {"export": {"render": False}}),
                                progress=False).to_json()
         assert report["registered_images"] == 2, (a, b)
-        pair = report["pairs"][0]
+        pair = json.loads((images.parent / "out" / "pairs.json").read_text())["pairs"][0]
         ims = report["images"]
         if pair["conditioning"] < 0.02:
             assert all(ims[n]["focal_status"] != "ok" for n in (a, b)), (a, b, pair)

@@ -141,6 +141,8 @@ def test_corrupt_images_are_skipped_with_a_warning(demo_scene, tmp_path, caplog)
                            options=fast_options(), progress=False).to_json()
     assert report["registered_images"] == 6
     assert "cut.jpg" in caplog.text and "garbage.jpg" in caplog.text
+    assert report["summary"]["skipped"] == {"cut.jpg": "truncated JPEG (no end-of-image marker)",
+                                            "garbage.jpg": "COLMAP could not read it or extract features"}
 
 
 # --------------------------------------------------------------------------------- the database
@@ -216,12 +218,13 @@ def test_interrupt_leaves_the_database_sound(demo_scene, tmp_path, sig, stage):
 def test_degenerate_geometry_completes_and_claims_no_focal(tmp_path, kind, tilt):
     """Axes meeting (tilt 0: every camera looks at the origin), pure rotation, a plane."""
     db, _ = make_scene(tmp_path, kind=kind, tilt_deg=tilt, noise_px=0.5, num_images=6)
-    report = pipeline.init(db, output=tmp_path / "out", options=fast_options(), progress=False).to_json()
+    result = pipeline.init(db, output=tmp_path / "out", options=fast_options(), progress=False)
+    report, pairs = result.to_json(), result.pairs_json()["pairs"]
     assert report["registered_images"] >= 2
-    assert report["pairs"] and all(p["status"] != "ok" for p in report["pairs"])
-    assert any("degenerate" in p["status"] or "ill-conditioned" in p["status"] for p in report["pairs"])
+    assert pairs and all(p["status"] != "ok" for p in pairs)
+    assert any(p["status"] in ("degenerate", "planar", "ill_conditioned") for p in pairs)
     for im in report["images"].values():
-        assert im["focal_init"] is None and im["focal_status"].startswith("unidentifiable")
+        assert im["focal_init"] is None and im["focal_status"] == "unidentifiable"
     assert integrity(db) == "ok"
 
 

@@ -12,12 +12,14 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import pytest
 
 from colmap_hartley import pipeline
 from colmap_hartley.colmap import database, features, matching, retrieval
 from colmap_hartley.options import load_options
 from colmap_hartley.report import CollectionReport
+from colmap_hartley.summary import format_summary
 from colmap_hartley.validation import OptionError
 
 
@@ -179,6 +181,16 @@ def test_a_folder_of_two_places_gives_a_model_each(two_rooms, tmp_path):
     assert {n: v["scene"] for n, v in data["images"].items()} == {
         n: i for i, s in enumerate(data["scenes"]) for n in s["images"]}
     assert report.registered_images == 10 and report.num_images == 10
+    assert next(iter(data)) == "summary"
+    summary = data["summary"]
+    assert (summary["scenes"], summary["images"], summary["registered"]) == (2, 10, 10)
+    assert all(pycolmap.Reconstruction(m).num_reg_images() == 5 for m in summary["models"])
+    for scene in data["scenes"]:
+        assert (tmp_path / "out" / scene["folder"] / "pairs.json").is_file()
+        assert (tmp_path / "out" / scene["folder"] / "focals.png").is_file()
+    text = format_summary(report)
+    assert "scene 0 (5 images, scene0/):" in text and "scene 1 (5 images, scene1/):" in text
+    assert text.count("model: 5 of 5 images registered") == 2
     # a rerun into the same folder replaces the scenes' outputs
     again = pipeline.init(db, output=tmp_path / "out", options=options, progress=False)
     assert again.registered_images == 10
