@@ -189,3 +189,9 @@ def test_cli_names_the_options_file_and_skipped_files(tmp_path, capsys):
     assert s["skipped"] == {"cut.jpg": "truncated JPEG (no end-of-image marker)", "empty.jpg": "missing or empty file"}
     assert "skipped 2 files: cut.jpg (truncated JPEG (no end-of-image marker)); empty.jpg (missing or empty file)" \
         in printed
+
+
+def test_calibrate_of_two_images_says_only_init_makes_their_model(tmp_path):
+    db, _ = make_scene(tmp_path, noise_px=0.5, num_images=2)
+    report = pipeline.calibrate_only(db, output=tmp_path / "out", options=_options(), progress=False)
+    assert "two images: COLMAP's mapper makes no model of two; `colmap-hartley init` does" in format_summary(report)
