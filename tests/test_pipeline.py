@@ -1,6 +1,7 @@
 """`colmap-hartley init` end to end: the built-in rendered scene (every run) and the CLI."""
 
 import json
+import math
 import shutil
 import sqlite3
 
@@ -9,6 +10,7 @@ import pycolmap
 import pytest
 
 from colmap_hartley import cli, pipeline
+from colmap_hartley.calibrate.calibration_options import CalibrationOptions
 from colmap_hartley.colmap import database, features
 from colmap_hartley.options import load_options
 
@@ -32,10 +34,15 @@ def test_demo_recovers_every_focal_and_registers_every_image(demo_scene, demo_ru
     truth = {n: c.focal for n, c in demo_scene.cameras.items()}
     assert report["registered_images"] == len(truth) == 6
     for name, im in report["images"].items():
-        assert im["focal_status"] == "ok", (name, im)
-        assert abs(im["focal_init"] / truth[name] - 1) < 0.02, (name, im, truth[name])
+        # Before mapping the principal point is known to about 1 % of the side, which leaves some of these
+        # pairs' focal lengths uncertain by 4-7 %: "weak" there, "ok" only within the claim bound.
+        assert im["focal_status"] in ("ok", "weak"), (name, im)
+        assert (im["focal_status"] == "ok") == (im["focal_sigma"] <= CalibrationOptions().max_claim_sigma)
+        assert abs(im["focal_init"] / truth[name] - 1) < min(0.02, 2 * im["focal_sigma"]), (name, im, truth[name])
+        # After mapping: within 1 %, and within 3 of the model's own sigma for it.
         assert abs(im["focal_final"] / truth[name] - 1) < 0.01, (name, im, truth[name])
-        assert 0 < im["focal_sigma"] <= 0.10  # "ok" means the honest uncertainty is within 10 %
+        assert 0 < im["focal_final_sigma"] < 0.01
+        assert abs(math.log(im["focal_final"] / truth[name])) < 3 * im["focal_final_sigma"], (name, im)
     # Six different focal lengths: the images must not have been merged into one camera.
     assert not report["camera_groups"]
     assert report["mean_reprojection_error"] < 1.0
