@@ -165,7 +165,7 @@ def test_presets_load_and_default_toml_is_the_defaults():
 
     from colmap_hartley.options import InitOptions, as_dict
 
-    configs = Path(__file__).resolve().parents[1] / "configs"
+    configs = Path(__file__).resolve().parents[1] / "colmap_hartley" / "configs"
     assert as_dict(load_options(configs / "default.toml")) == as_dict(InitOptions())
     # Every key written out, none missing: the file IS the defaults.
     assert tomllib.loads((configs / "default.toml").read_text()) == as_dict(InitOptions())

@@ -60,7 +60,13 @@ from colmap_hartley.colmap.database.records import (
     principal_point,
 )
 from colmap_hartley.colmap.database.schema import REQUIRED_SCHEMA, check_database, create_database
-from colmap_hartley.colmap.database.write import share_camera, split_camera, write_calibration, write_focal_lengths
+from colmap_hartley.colmap.database.write import (
+    WriteOptions,
+    share_camera,
+    split_camera,
+    write_calibration,
+    write_focal_lengths,
+)
 
 __all__ = [
     "BACKUP_SUFFIX",
@@ -73,6 +79,7 @@ __all__ = [
     "PairMatches",
     "Snapshot",
     "TwoViewConfig",
+    "WriteOptions",
     "backup_database",
     "call_colmap",
     "check_database",

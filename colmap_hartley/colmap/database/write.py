@@ -14,6 +14,7 @@ import os
 import sqlite3
 from collections.abc import Iterable, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,10 +33,22 @@ from colmap_hartley.colmap.database.errors import (
 from colmap_hartley.colmap.database.read import read_images
 from colmap_hartley.colmap.database.records import ImageRecord, model_name, param_idxs
 from colmap_hartley.colmap.database.schema import check_database
+from colmap_hartley.validation import check_fields
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["share_camera", "split_camera", "write_calibration", "write_focal_lengths"]
+__all__ = ["WriteOptions", "share_camera", "split_camera", "write_calibration", "write_focal_lengths"]
+
+
+@dataclass(kw_only=True)
+class WriteOptions:
+    """What the write stage puts into the database besides the focal lengths and shared cameras."""
+
+    # calibrate: has_prior_focal_length = 1 on the cameras whose focal status is "ok" (its risk: `calibrate --help`)
+    mark_priors: bool = False
+
+    def __post_init__(self):
+        check_fields(self)
 
 
 def _encode_params(model: str, params: np.ndarray, focal: float) -> bytes:
@@ -289,18 +302,32 @@ def _write_k1(conn: sqlite3.Connection, p: Path, k1: Mapping[int, float]) -> Non
         conn.execute("UPDATE cameras SET params = ? WHERE camera_id = ?", (params.astype("<f8").tobytes(), cam_id))
 
 
+def _mark_priors(conn: sqlite3.Connection, camera_of: Mapping[str, int], written: Iterable[int],
+                 names: Iterable[str]) -> None:
+    """``prior_focal_length = 1`` on each written camera all of whose images are in `names`."""
+    names = set(names)
+    images_of: dict[int, list[str]] = {}
+    for name, cam_id in camera_of.items():
+        images_of.setdefault(cam_id, []).append(name)
+    for cam_id in sorted(written):
+        if all(n in names for n in images_of.get(cam_id, [None])):
+            conn.execute("UPDATE cameras SET prior_focal_length = 1 WHERE camera_id = ?", (cam_id,))
+
+
 def write_calibration(
     db_path: str | os.PathLike[str],
     groups: Iterable[Iterable[str]],
     focals: Mapping[str, float],
     k1: Mapping[str, float] | None = None,
     *,
+    mark_priors: Iterable[str] = (),
     timeout: float,
 ) -> tuple[list[int], dict[str, ImageRecord]]:
     """The calibration stage's writes, in ONE transaction: each group of image names is moved onto
     one camera (:func:`share_camera`), then the focal length of each named image (pixels) is written
     into its camera (:func:`write_focal_lengths`, ``set_prior=False``; user priors are kept), and its
-    radial distortion ``k1`` (COLMAP's SIMPLE_RADIAL / RADIAL first radial parameter).
+    radial distortion ``k1`` (COLMAP's SIMPLE_RADIAL / RADIAL first radial parameter). The cameras
+    written whose images are all in ``mark_priors`` get ``prior_focal_length = 1``, for another mapper.
 
     Returns (the camera ids whose user prior was kept, the images as they are now).
     """
@@ -321,6 +348,7 @@ def write_calibration(
         by_camera = {camera_of[n]: f for n, f in focals.items()}
         skipped = _write_focals(conn, p, by_camera, set_prior=False, overwrite_priors=False)
         _write_k1(conn, p, {camera_of[n]: v for n, v in (k1 or {}).items() if n in camera_of})
+        _mark_priors(conn, camera_of, set(by_camera) - set(skipped), mark_priors)
     if skipped:
         logger.info("kept the user's prior focal length of camera(s) %s", skipped)
     logger.info("wrote %d focal length(s) to %s", len(by_camera) - len(skipped), p)
