@@ -22,8 +22,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
-__all__ = ["WriteFailed", "atomic_dir", "atomic_file", "check_room", "check_writable", "make_dirs", "reason",
-           "remove_stale_temporaries", "replace_dir", "size_limit", "temp_name", "write_bytes", "write_text"]
+__all__ = ["WriteFailed", "atomic_dir", "atomic_file", "check_room", "check_writable", "make_dirs", "printable_name",
+           "reason", "remove_stale_temporaries", "replace_dir", "size_limit", "temp_name", "write_bytes", "write_text"]
 
 
 class WriteFailed(Exception):
@@ -61,6 +61,12 @@ def reason(exc: BaseException) -> str:
             return _REASONS[exc.errno]
         return exc.strerror or str(exc)
     return str(exc)
+
+
+def printable_name(name: str) -> str:
+    """A file name as it can be shown and written to JSON: bytes that are not UTF-8 (which os.listdir
+    decodes with surrogate escapes, as unzipping a Windows ZIP leaves them) as \\xNN."""
+    return name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
 
 
 def temp_name(path: str | os.PathLike, tag: str = "tmp") -> Path:

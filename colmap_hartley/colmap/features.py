@@ -6,11 +6,13 @@ Verified against pycolmap 4.2.1 on this project's machines (2 cores, no GPU):
   the database yet and extracts SIFT for them; images that already have keypoints AND
   descriptors are skipped by COLMAP itself (``IMAGE_EXISTS``). It creates the database when
   missing.
-* An unreadable file (not an image) is skipped by COLMAP with a glog warning
-  (``BITMAP_ERROR``) and never enters the database. A TRUNCATED JPEG, however, is decoded
-  partially and imported with a handful of keypoints from the grey remainder ("SIFT" in
-  docs/measurements.md). :func:`extract` therefore checks every JPEG for its end-of-image marker
-  first and skips truncated ones with a logged warning.
+* An unreadable file (not an image) is skipped by COLMAP with a glog error (``BITMAP_ERROR``)
+  and never enters the database. A TRUNCATED JPEG, however, is decoded partially and imported
+  with a handful of keypoints from the grey remainder ("SIFT" in docs/measurements.md).
+  :func:`extract` therefore checks every file's header (and a JPEG's end-of-image marker) first
+  and skips what is not an image, each reported once (`Extraction.skipped`, with its reason).
+* A file name that is not UTF-8 (os.listdir's surrogate escapes, as unzipping a Windows ZIP
+  leaves them) cannot be passed to pycolmap or stored in the database: it is skipped.
 * ``CameraMode.SINGLE`` refuses images whose size differs from the first one
   (``CAMERA_SINGLE_DIM_ERROR``, image skipped); a later SINGLE run would create a second camera
   unless ``ImageReaderOptions.existing_camera_id`` is set, which is done here.
@@ -31,6 +33,8 @@ from typing import Literal
 import pycolmap
 
 from colmap_hartley.colmap import database, polling
+from colmap_hartley.files import printable_name
+from colmap_hartley.statuses import describe
 from colmap_hartley.validation import OptionError, check_fields
 
 logger = logging.getLogger(__name__)
@@ -40,10 +44,13 @@ __all__ = [
     "CameraMode",
     "Extraction",
     "FeatureOptions",
+    "SkipReason",
+    "SkippedImage",
     "extract",
     "is_truncated_jpeg",
     "feature_settings",
     "list_images",
+    "usable_name",
 ]
 
 #: File name endings treated as images (case-insensitive); other files are ignored.
@@ -85,6 +92,40 @@ class FeatureOptions:
             raise OptionError(f"camera_model: {self.camera_model!r} is not a COLMAP camera model ({', '.join(models)})")
 
 
+class SkipReason(StrEnum):
+    """Why an image file was not used."""
+
+    NAME_NOT_UTF8 = "name not UTF-8"
+    EMPTY = "empty"
+    NOT_AN_IMAGE = "not an image"
+    TRUNCATED = "truncated"
+    UNREADABLE = "unreadable"  # COLMAP could not read it or extract features
+
+
+@dataclass
+class SkippedImage:
+    reason: SkipReason
+    detail: str = ""
+
+    @property
+    def text(self) -> str:
+        return describe(self.reason, self.detail)
+
+
+_SKIP_DETAILS = {
+    SkipReason.NAME_NOT_UTF8: "COLMAP's database stores UTF-8 names (unzipping a Windows ZIP leaves such names); "
+                              "rename the file",
+    SkipReason.EMPTY: "the file has no bytes",
+    SkipReason.NOT_AN_IMAGE: "no JPEG, PNG, TIFF, BMP, PNM or WebP header",
+    SkipReason.TRUNCATED: "a JPEG without its end-of-image marker (cut off)",
+    SkipReason.UNREADABLE: "COLMAP could not read it or extract features (--verbose shows COLMAP's log)",
+}
+
+
+def _skip(reason: SkipReason) -> SkippedImage:
+    return SkippedImage(reason, _SKIP_DETAILS[reason])
+
+
 @dataclass
 class Extraction:
     """What the extraction stage did."""
@@ -92,7 +133,9 @@ class Extraction:
     # names extracted now, by the SIFT settings used (first octave, feature cap)
     settings: dict[tuple[int, int], list[str]] = field(default_factory=dict)
     extracted: list[str] = field(default_factory=list)  # names extracted now
-    skipped: list[str] = field(default_factory=list)  # names that could not be used, with a warning
+    # files that could not be used, by their printable name (files.printable_name), sorted
+    skipped: dict[str, SkippedImage] = field(default_factory=dict)
+    already: int = 0  # images that had features before this run
 
 
 def list_images(image_path: str | os.PathLike[str]) -> list[str]:
@@ -147,19 +190,44 @@ def feature_settings(options: FeatureOptions, *, num_images: int, max_side: int 
     return octave, options.max_num_features
 
 
-def _usable_files(image_path: Path, names: Iterable[str]) -> tuple[list[str], list[str]]:
-    """(good, skipped): missing, empty and truncated files are skipped with a warning."""
-    good, skipped = [], []
+def usable_name(name: str) -> bool:
+    """Whether pycolmap and the database can take the file name (UTF-8)."""
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+# The first bytes of the formats COLMAP reads (JPEG, PNG, TIFF and BigTIFF, BMP, PNM, WebP).
+_MAGIC = (b"\xff\xd8\xff", b"\x89PNG\r\n\x1a\n", b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+", b"BM",
+          *(b"P%d" % i for i in range(1, 8)))
+
+
+def _is_image_header(head: bytes) -> bool:
+    return head.startswith(_MAGIC) or (head[:4] == b"RIFF" and head[8:12] == b"WEBP")
+
+
+def _unusable(file: Path, name: str) -> SkipReason | None:
+    if not usable_name(name):
+        return SkipReason.NAME_NOT_UTF8
+    if not file.is_file() or file.stat().st_size == 0:
+        return SkipReason.EMPTY
+    with open(file, "rb") as fh:
+        if not _is_image_header(fh.read(12)):
+            return SkipReason.NOT_AN_IMAGE
+    return SkipReason.TRUNCATED if is_truncated_jpeg(file) else None
+
+
+def _usable_files(image_path: Path, names: Iterable[str]) -> tuple[list[str], dict[str, SkippedImage]]:
+    """(good, skipped): files COLMAP must not be handed, by their printable name and why."""
+    good, skipped = [], {}
     for name in names:
-        file = image_path / name
-        if not file.is_file() or file.stat().st_size == 0:
-            logger.warning("skipping %s: missing or empty file", name)
-            skipped.append(name)
-        elif is_truncated_jpeg(file):
-            logger.warning("skipping %s: truncated JPEG (no end-of-image marker)", name)
-            skipped.append(name)
-        else:
+        why = _unusable(image_path / name, name)
+        if why is None:
             good.append(name)
+        else:
+            skipped[printable_name(name)] = _skip(why)
     return good, skipped
 
 
@@ -186,8 +254,10 @@ def extract(
 
     New cameras start at COLMAP's guess ``f = 1.2 * max(w, h)`` with ``has_prior_focal_length``
     False (no EXIF) and the image centre as principal point. ``image_names`` restricts the work to
-    these names (default: every image file under ``image_path``). Truncated JPEGs are skipped
-    with a warning; files COLMAP cannot read are reported after extraction. Creates the database
+    these names (default: every image file under ``image_path``). Files that are not images,
+    truncated JPEGs and names that are not UTF-8 are never handed to COLMAP, and files COLMAP
+    could not read are found after extraction: all in `Extraction.skipped`, for the caller to
+    report (once). Creates the database
     if it does not exist; the caller has checked an existing one. ``on_progress(done, total)``
     follows the extracted images while one extractor call per SIFT setting runs (`polling`); Ctrl-C
     cancels it.
@@ -213,9 +283,12 @@ def extract(
         if name in done:
             result.extracted.append(name)
         else:
-            logger.warning("skipping %s: COLMAP could not read it or extract features (see its log)", name)
-            result.skipped.append(name)
-    result.skipped.sort()
+            skip = _skip(SkipReason.UNREADABLE)
+            if options.camera_mode is CameraMode.SINGLE:  # COLMAP's CAMERA_SINGLE_DIM_ERROR
+                skip.detail = "COLMAP could not read it, or its size is not the one camera's (camera_mode single)"
+            result.skipped[printable_name(name)] = skip
+    result.skipped = dict(sorted(result.skipped.items()))
+    result.already = len(good) - len(result.extracted) - sum(n in result.skipped for n in good)
     return result
 
 

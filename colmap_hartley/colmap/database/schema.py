@@ -63,14 +63,15 @@ def check_database(path: str | os.PathLike[str], *, timeout: float) -> None:
     """
     p = Path(path)
     if not p.exists():
-        raise DatabaseError(f"database not found: {p} (run feature extraction first or fix the path)")
+        raise DatabaseError(f"database not found: {p} (fix the path, or pass --image_path to create it)")
     if not p.is_file():
         raise DatabaseError(f"database path is not a file: {p} (pass the .db file, not its folder)")
     with open(p, "rb") as fh:
         magic = fh.read(len(_SQLITE_MAGIC))
     if magic != _SQLITE_MAGIC:
         if not magic:
-            raise DatabaseError(f"database file is empty: {p} (delete it and run feature extraction)")
+            raise DatabaseError(f"database file is empty: {p} (delete it, and pass --image_path to create it from "
+                                    "the images)")
         raise DatabaseError(f"not an SQLite file: {p} (pass the COLMAP database, e.g. database.db)")
     try:
         conn = connect_ro(p, timeout)
