@@ -9,11 +9,13 @@ import sys
 from pathlib import Path
 
 from colmap_hartley import __version__
+from colmap_hartley.console import CONSOLE
 
 # The stage modules (pycolmap, OpenCV, scipy: a second or more) are imported inside main(), so that
 # an interrupt during the start-up is the same clean stop as one later.
 
-logger = logging.getLogger("colmap_hartley")
+logger = logging.getLogger("colmap_hartley.cli")
+console = logging.getLogger(CONSOLE)
 
 DESCRIPTION = """\
 Bootstrap a COLMAP reconstruction of photos of unknown origin (no EXIF, mixed cameras, unknown
@@ -34,24 +36,48 @@ What it writes:
                           inliers, conditioning, status, f1, f2; the initial pair; timings.
 
 Examples:
-  colmap-hartley init --demo                               built-in scene, no data needed
-  colmap-hartley init --db project.db --image_path images  extract, match, calibrate, map
-  colmap-hartley init --db project.db --config configs/few-images.toml
+  colmap-hartley init --demo                                          built-in scene, no data needed
+  colmap-hartley init --database_path project.db --image_path images  extract, match, calibrate, map
+  colmap-hartley init --database_path project.db --config few-images  an existing database, 2-3 photos
 A database another program holds is waited for (--lock_timeout), a damaged one refused untouched;
 a file that cannot be written (disk full, read-only folder) is one line of error, nothing partial.
 Exit status: 0 a model was written (a focal length the images could not give is a warning and a
 report field; --require_focal makes it exit status 2); 1 bad input, a locked, damaged or unwritable
 database or output, or nothing reconstructed; 130 interrupted (SIGINT or SIGTERM)."""
 
+CALIBRATE_DESCRIPTION = """\
+Calibrate the cameras of a COLMAP database for your own mapper (COLMAP's, GLOMAP, hloc) and stop:
+features and matches missing from the database are computed first (from --image_path), then each
+image's focal length is recovered from the image pairs (Hartley's algorithm, ECCV 1992, with its
+uncertainty), images of one camera are given one shared camera, and the focal lengths, shared
+cameras and radial distortion are written into the database in one transaction. No model is made."""
+
 CALIBRATE_EPILOG = """\
-Runs the stages of init up to the calibration (extraction and matching where missing, robust F,
-Hartley's focal lengths, camera sharing) and writes the focal lengths and shared cameras into the
-database, then stops: COLMAP's or GLOMAP's own mapper, or hloc, continues from the database.
-Writes DB.hartley-backup and OUTPUT/report.json (no model).
+What it writes:
+  DB                  the focal lengths, as the mapper's starting values (has_prior_focal_length stays 0
+                      unless --mark_priors), shared cameras and radial distortion; cameras with a prior
+                      of yours are kept.
+  DB.hartley-backup   the database before the first write (restore with  cp DB.hartley-backup DB).
+  OUTPUT/report.json  per image the focal length, its uncertainty (focal_sigma) and status.
+
+Then map, e.g. with pycolmap:
+  python -c "import pycolmap; pycolmap.incremental_mapping('project.db', 'images', 'sparse')"
+(or: colmap mapper --database_path project.db --image_path images --output_path sparse)
+Two images: COLMAP's incremental mapper makes no model of two images (its initial-pair checks reject
+them, also with --mark_priors: measured on four pairs); the two-view model of two images is what
+colmap-hartley init  makes, not calibrate.
+
+--mark_priors: COLMAP then takes these focal lengths as known: its incremental mapper registers their
+images without estimating a focal (P3P, not P4Pf), prefers them for its initial pair, and verifies new
+matches between two of them as calibrated (E, not F); its global mapper filters their observations
+with its strict threshold (twice as strict as for the other cameras). A wrong prior is then only
+corrected if the bundle adjustment refines focal lengths (COLMAP's default; not when you fix them),
+and a later init or calibrate keeps it as yours. "ok" means uncertain by at most 10 % (report.json's
+focal_sigma): mark them when you trust that.
 
 Examples:
-  colmap-hartley calibrate --db project.db --image_path images
-  colmap mapper --database_path project.db --image_path images --output_path sparse
+  colmap-hartley calibrate --database_path project.db --image_path images
+  colmap-hartley calibrate --database_path project.db --mark_priors
 Exit status: 0 done (--require_focal: 2 when no focal length could be recovered); 1 bad input;
 130 interrupted."""
 
@@ -62,32 +88,39 @@ def _add_common(p: argparse.ArgumentParser, *, demo: bool) -> None:
     from colmap_hartley.colmap.mapping import Mapper
 
     src = p.add_argument_group("input")
-    src.add_argument("--db", type=Path, help="COLMAP database (created from --image_path if missing)")
+    src.add_argument("--database_path", "--db", type=Path, dest="database_path",
+                     help="COLMAP database (created from --image_path if missing, with its folder)")
     src.add_argument("--image_path", type=Path,
-                     help="folder of the images; features and matches missing from the database are "
-                          "computed with COLMAP's SIFT (CPU)")
+                     help="folder of the images, as the database names them (COLMAP's image_path); features "
+                          "and matches missing from the database are computed with COLMAP's SIFT (CPU)")
     if demo:
         src.add_argument("--demo", action="store_true",
                          help="run on a built-in rendered scene (six cameras of different, known focal "
                               "lengths) and compare with the truth; needs no data")
     out = p.add_argument_group("output")
-    out.add_argument("--output", type=Path, default=None,
-                     help="output folder (default: hartley/ next to the database; demo: hartley-demo/)")
+    out.add_argument("--output_path", "--output", type=Path, default=None, dest="output_path",
+                     help="output folder (default: hartley/ next to the database"
+                          + ("; demo: hartley-demo/)" if demo else ")"))
     out.add_argument("--overwrite", action="store_true",
                      help="allow an output folder that holds other files (an earlier run's is replaced)")
     opt = p.add_argument_group("options (override the preset)")
-    opt.add_argument("--config", type=Path,
-                     help="TOML preset (configs/default.toml, configs/large.toml, configs/few-images.toml)")
+    opt.add_argument("--config", metavar="PRESET",
+                     help="a TOML file, or a preset shipped with colmap-hartley: default, few-images (2-3 photos), "
+                          "large (hundreds)")
     if demo:
         opt.add_argument("--mapper", choices=[m.value for m in Mapper],
                          help="continue with COLMAP's incremental mapper (default) or run its global mapper "
                               "from our calibration")
+    else:
+        opt.add_argument("--mark_priors", action="store_true",
+                         help='set has_prior_focal_length = 1 on the cameras whose focal status is "ok", for your '
+                              "own mapper (its risk: below)")
     opt.add_argument("--share", choices=[m.value for m in ShareMode],
                      help="one focal for images of one size: when the pairs agree (auto), or force it")
     opt.add_argument("--camera_mode", choices=[m.value for m in CameraMode],
                      help="cameras made when importing images: one per image (default) or one shared")
     opt.add_argument("--num_threads", type=int, help="threads for COLMAP (default 2)")
-    opt.add_argument("--seed", type=int, help="random seed (default 0: runs are repeatable)")
+    opt.add_argument("--seed", type=int, help="random seed, 0 to 2147483647 (default 0: runs are repeatable)")
     opt.add_argument("--lock_timeout", type=float, metavar="SECONDS",
                      help="how long to wait for a database another program holds (COLMAP's GUI, another run) "
                           "before giving up with nothing written (default 30)")
@@ -97,7 +130,8 @@ def _add_common(p: argparse.ArgumentParser, *, demo: bool) -> None:
                      help="exit with status 2 when no focal length could be recovered from the images")
     log = p.add_argument_group("messages")
     log.add_argument("-v", "--verbose", action="store_true",
-                     help="debug messages, COLMAP's own log and tracebacks on errors")
+                     help="every message with its level and module, debug messages, COLMAP's own log and "
+                          "tracebacks on errors")
     log.add_argument("-q", "--quiet", action="store_true", help="warnings and the summary only; no progress bars")
 
 
@@ -118,7 +152,7 @@ def _build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_common(p, demo=True)
     c = sub.add_parser("calibrate", help="calibrate the cameras into the database and stop (for other mappers)",
-                       description=DESCRIPTION, epilog=CALIBRATE_EPILOG,
+                       description=CALIBRATE_DESCRIPTION, epilog=CALIBRATE_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_common(c, demo=False)
     return parser
@@ -140,27 +174,49 @@ def _overrides(args) -> dict:
         o["lock_timeout"] = args.lock_timeout
     if getattr(args, "no_render", False):
         o.setdefault("export", {})["render"] = False
+    if getattr(args, "mark_priors", False):
+        o.setdefault("write", {})["mark_priors"] = True
     return o
 
 
 NO_FOCAL = ("no focal length could be recovered from these images (every pair is degenerate or "
-            "ill-conditioned, see report.json); the model starts from COLMAP's guess")
+            "ill-conditioned, see report.json)")
 
 
-def _finish(report, args) -> int:
-    """The exit status of a finished run (the summary is printed)."""
+def _finish(report, args, *, then: str) -> int:
+    """The exit status of a finished run (the summary is printed); `then` ends the no-focal line."""
     if not report.focal_recovered:
-        print(f"colmap-hartley: {'error' if args.require_focal else 'warning'}: {NO_FOCAL}", file=sys.stderr)
+        print(f"colmap-hartley: {'error' if args.require_focal else 'warning'}: {NO_FOCAL}; {then}", file=sys.stderr)
         return 2 if args.require_focal else 0
     return 0
 
 
 def _input(args) -> tuple[Path, Path | None, Path]:
-    if args.db is None:
+    if args.database_path is None:
         from colmap_hartley.pipeline import InitError
 
-        raise InitError("--db is required (or --demo for the built-in scene)")
-    return args.db, args.image_path, args.output or args.db.parent / "hartley"
+        raise InitError("--database_path is required" + (" (or --demo for the built-in scene)"
+                                                          if args.command == "init" else ""))
+    db = args.database_path
+    return db, args.image_path, args.output_path or db.parent / "hartley"
+
+
+def _demo_input(args) -> tuple[Path, Path, Path, dict[str, float]]:
+    """The demo scene rendered anew: its database, images, output folder and true focal lengths."""
+    import time
+
+    from colmap_hartley import demo
+
+    output = args.output_path or Path("hartley-demo")
+    scene_dir = output.parent / (output.name + "-scene")
+    t0 = time.perf_counter()
+    scene = demo.make_demo_scene(scene_dir)
+    db = scene_dir / "database.db"
+    if db.exists():
+        db.unlink()  # the demo is built anew each time
+    console.info("%-9s %d images rendered into %s, %.1f s", "demo", len(scene.cameras), scene.image_dir,
+                 time.perf_counter() - t0)
+    return db, scene.image_dir, output, {n: c.focal for n, c in scene.cameras.items()}
 
 
 def run_init(args) -> int:
@@ -171,28 +227,24 @@ def run_init(args) -> int:
     options = load_options(args.config, _overrides(args))
     truth = None
     if args.demo:
-        from colmap_hartley import demo
-
-        output = args.output or Path("hartley-demo")
-        scene_dir = output.parent / (output.name + "-scene")
-        logger.info("rendering the demo scene into %s", scene_dir)
-        scene = demo.make_demo_scene(scene_dir)
-        db, image_path = scene_dir / "database.db", scene.image_dir
-        truth = {n: c.focal for n, c in scene.cameras.items()}
-        if db.exists():
-            db.unlink()  # the demo is built anew each time
+        db, image_path, output, truth = _demo_input(args)
     else:
         db, image_path, output = _input(args)
     report = pipeline.init(db, image_path=image_path, output=output, options=options,
-                           overwrite=args.overwrite or args.demo, progress=not args.quiet)
+                           overwrite=args.overwrite or args.demo, progress=args.bars)
     if truth:
         report.truth_focal = truth
         report.write(Path(report.output))
-    print(format_summary(report))
+    print(format_summary(report), flush=True)
     if report.registered_images < 2:
         print("colmap-hartley: error: no model could be reconstructed", file=sys.stderr)
         return 1
-    return _finish(report, args)
+    return _finish(report, args, then="the model starts from COLMAP's guess")
+
+
+def _two_images(report) -> bool:
+    scenes = [report] if not hasattr(report, "scenes") else [r for r in report.scenes if r is not None]
+    return any(len(r.images) == 2 for r in scenes)
 
 
 def run_calibrate(args) -> int:
@@ -203,23 +255,18 @@ def run_calibrate(args) -> int:
     options = load_options(args.config, _overrides(args))
     db, image_path, output = _input(args)
     report = pipeline.calibrate_only(db, image_path=image_path, output=output, options=options,
-                                     overwrite=args.overwrite, progress=not args.quiet)
-    print(format_summary(report))
-    return _finish(report, args)
+                                     overwrite=args.overwrite, progress=args.bars)
+    print(format_summary(report), flush=True)
+    if _two_images(report):
+        logger.warning("COLMAP's incremental mapper makes no model of two images (its initial-pair checks "
+                       "reject them); colmap-hartley init makes their two-view model")
+    console.info("next: your own mapper on the database, e.g. pycolmap.incremental_mapping(%r, %s, 'sparse')",
+                 str(db), repr(str(image_path)) if image_path is not None else "IMAGE_PATH")
+    return _finish(report, args, then="the database keeps COLMAP's guess")
 
 
 def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
-
-
-def _configure_logging(verbose: bool, quiet: bool) -> None:
-    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    logging.getLogger().setLevel(logging.WARNING)
-    logger.setLevel(level)
-    from colmap_hartley.colmap import mapping
-
-    mapping.set_colmap_verbosity(verbose)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -231,7 +278,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _build_parser().parse_args(argv)
         verbose = args.verbose
-        _configure_logging(args.verbose, args.quiet)
+        from colmap_hartley import console as output
+
+        verbosity = output.Verbosity.VERBOSE if args.verbose else output.Verbosity.QUIET if args.quiet \
+            else output.Verbosity.NORMAL
+        output.configure(verbosity)
+        args.bars = output.bars_enabled(verbosity)
         # Again: importing pycolmap installs glog's handler, which would abort the process instead.
         signal.signal(signal.SIGTERM, _raise_interrupt)
         from colmap_hartley.colmap.database import DatabaseError

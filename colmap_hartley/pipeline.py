@@ -21,8 +21,10 @@ from pathlib import Path
 
 import pycolmap
 
-from colmap_hartley import files, stages
+from colmap_hartley import files, stage_notes, stages
 from colmap_hartley.colmap import database, mapping, models
+from colmap_hartley.colmap.features import Extraction
+from colmap_hartley.console import CONSOLE
 from colmap_hartley.export.render import tile_pngs
 from colmap_hartley.export.worker import RenderWorker
 from colmap_hartley.options import InitOptions, as_dict
@@ -32,6 +34,7 @@ from colmap_hartley.report import CollectionReport, Report, build_report
 from colmap_hartley.timing import PAUSE_AT_ENV, Timings
 
 logger = logging.getLogger(__name__)
+console = logging.getLogger(CONSOLE)
 
 __all__ = ["PAUSE_AT_ENV", "InitError", "calibrate_only", "init"]
 
@@ -50,6 +53,7 @@ class Run:
     worker: RenderWorker | None  # the renderer, started early
     timings: Timings
     backup: Path | None = None
+    extraction: Extraction | None = None  # what the extract stage did (None: it did not run)
 
     @property
     def image_dir(self) -> Path:
@@ -60,36 +64,44 @@ def _scene(run: Run, folder: Path, snap: database.Snapshot, timings: Timings, *,
            caption: Callable[[pycolmap.Reconstruction], list[str]]) -> Report:
     """The stages of one scene (`snap` holds its images only), its outputs in `folder`; its report."""
     db_path, options = run.db_path, run.options
-    with timings.stage("pairs"):
+    with timings.stage("pairs") as line:
         observed = stages.fundamentals(snap, options, run.progress, run.pool)
-    with timings.stage("calibrate"):
+        line.note = f"robust F of {len(observed)} pairs"
+    with timings.stage("calibrate") as line:
         images_in = stages.image_inputs(snap.images)
         lens_result = stages.calibrate_cameras(snap, observed, images_in, options, run.progress, run.pool)
         calib = lens_result.calibration
-    with timings.stage("seed"):
+        line.note = stage_notes.note_calibrate(calib)
+    with timings.stage("seed") as line:
         seed = stages.choose_initial_pair(lens_result.geometries, calib, images_in, options)
-    with timings.stage("write"):
-        written = stages.write_cameras(db_path, lens_result, options)
+        line.note = stage_notes.note_seed(seed)
+    with timings.stage("write") as line:
+        written, count = stages.write_cameras(db_path, lens_result, options, mark_priors=not run.reconstruct)
         images = {n: written[n] for n in snap.images}
         rec = stages.build_seed_model(db_path, snap, images, seed, calib, images_in, folder,
                                       options) if run.reconstruct else None
+        line.note = stage_notes.note_write(db_path, count, None if rec is None else folder / "init")
     result, chosen = mapping.MappingResult({}), None
     if run.reconstruct:
-        with timings.stage("map"):
+        with timings.stage("map") as line:
             result = mapping.run_mapping(db_path, run.image_dir, folder, rec, images, options.mapping,
                                          num_threads=options.num_threads, seed=options.seed, progress=run.progress,
                                          lock_timeout=options.lock_timeout, restrict=restrict)
-        with timings.stage("select"):
+            line.note = stage_notes.note_map(result, len(images))
+        with timings.stage("select") as line:
             chosen = stages.select_after_mapping(db_path, folder, result, options, sorted(images), restrict)
             if chosen is not None:
                 written = database.read_images(db_path)
                 images = {n: written[n] for n in snap.images}
-    with timings.stage("export"):
+            line.note = stage_notes.note_select(chosen)
+    with timings.stage("export") as line:
         summaries = {i: models.model_summary(m) for i, m in result.models.items()}
         report = build_report(database=db_path, backup=None, output=folder, images=images, lens=lens_result,
                               seed=seed, model_summaries=summaries, options=as_dict(options), selection=chosen)
+        report.mapped = run.reconstruct
         if result.best is not None:
             report.export = stages.export_model(result.best, folder, options, caption(result.best), run.worker)
+        line.note = stage_notes.note_export(report.export)
     return report
 
 
@@ -99,10 +111,14 @@ def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bo
     db_path, output = Path(db_path), Path(output)
     image_path = Path(image_path) if image_path is not None else None
     timings = Timings()
-    with timings.stage("prepare"):
+    with timings.stage("prepare") as line:
         check_output(output, overwrite)  # everything that can refuse the run comes before any write
         backup = prepare_database(db_path, image_path, lock_timeout=options.lock_timeout)
         prepare_output(output, overwrite)
+        line.note = stage_notes.note_prepare(db_path, backup)
+    if reconstruct and options.write.mark_priors:
+        logger.warning("write.mark_priors is for calibrate: init's mapper refines the focal lengths itself; "
+                       "no camera is marked")
     # The renderer starts now and waits: its start overlaps with the stages before the export.
     worker = RenderWorker(options.export.width, options.export.height) \
         if reconstruct and options.export.render else None
@@ -121,14 +137,18 @@ def _stages(run: Run) -> Report | CollectionReport:
     db_path, options, timings = run.db_path, run.options, run.timings
     matched = None
     if run.image_path is not None:
-        with timings.stage("extract"):
-            stages.extract_features(db_path, run.image_path, options, run.progress)
-        with timings.stage("match"):
+        with timings.stage("extract") as line:
+            run.extraction = stages.extract_features(db_path, run.image_path, options, run.progress)
+            line.note = stage_notes.note_extract(run.extraction)
+        with timings.stage("match") as line:
             matched = stages.match_images(db_path, options, run.progress)
-    with timings.stage("read"):
+            line.note = stage_notes.note_match(matched)
+    with timings.stage("read") as line:
         snap = stages.read_database(db_path, options)
-    with timings.stage("split"):
+        line.note = stage_notes.note_read(snap)
+    with timings.stage("split") as line:
         groups = stages.group_into_scenes(db_path, snap, options)
+        line.note = stage_notes.note_split(groups)
     num_scenes = len(groups.scenes)
     reports: list[Report | None] = []
     failures: dict[int, str] = {}
@@ -136,8 +156,8 @@ def _stages(run: Run) -> Report | CollectionReport:
         folder = run.output if num_scenes == 1 else files.make_dirs(run.output / f"scene{i}",
                                                                      what="the scene's folder")
         if num_scenes > 1:
-            logger.info("scene %d of %d: %d images, outputs in %s", i, num_scenes, len(scene.images), folder)
-        scene_timings = Timings()
+            console.info("scene %d of %d: %d images, outputs in %s", i, num_scenes, len(scene.images), folder)
+        scene_timings = Timings(label=f"scene {i}: " if num_scenes > 1 else "")
 
         def caption(rec, i=i, scene=scene):
             return stages.caption(i, num_scenes, rec, scene.images, groups.left_out)

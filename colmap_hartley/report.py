@@ -137,6 +137,7 @@ class Report:
     matching: dict | None = None  # what the matching stage did (None: it did not run)
     split: SceneSplit | None = None  # the collection's scenes, when this is its only one
     scene: int | None = None  # this scene's index, in a collection of several
+    mapped: bool = True  # False: calibrate, which makes no model (registered_images, focal_final mean nothing)
 
     @property
     def focal_recovered(self) -> bool:

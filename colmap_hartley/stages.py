@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import pycolmap
@@ -27,11 +28,12 @@ logger = logging.getLogger("colmap_hartley.pipeline")
 
 
 def extract_features(db_path: Path, image_path: Path, options: InitOptions, progress: bool) -> features.Extraction:
+    """Features for the images that have none; each file that could not be used is one warning."""
     with progress_bar("features", "image", progress) as advance:
         result = features.extract(db_path, image_path, options.features, num_threads=options.num_threads,
                                   on_progress=advance, lock_timeout=options.lock_timeout)
-    for name in result.skipped:
-        logger.warning("skipped unreadable image %s", name)
+    for name, skip in result.skipped.items():
+        logger.warning("skipped %s: %s", name, skip.text)
     return result
 
 
@@ -66,10 +68,10 @@ def group_into_scenes(db_path: Path, snap: database.Snapshot, options: InitOptio
         return scenes.SceneSplit([scenes.Scene(names, len(snap.pairs), 0)], {})
     result = scenes.split_scenes(names, links, options.scenes,
                                  num_keypoints={n: len(k) for n, k in snap.keypoints.items()})
-    for name, why in result.left_out.items():
-        logger.warning("left out %s: %s", name, why)
+    for name, why in result.left_out.items():  # the summary names them; the split's line counts them
+        logger.info("left out %s: %s", name, why)
     for link in result.rejected_links:
-        logger.warning("not followed: %s", link["why"])
+        logger.info("not followed: %s", link["why"])
     if not result.scenes:
         reasons = "; ".join(f"{n}: {w}" for n, w in list(result.left_out.items())[:3])
         raise InitError(f"no two images share enough verified matches to make a model ({reasons})")
@@ -136,18 +138,33 @@ def choose_initial_pair(geometries: list[pairs.PairGeometry], calib: focal_lengt
     return choice
 
 
-def write_cameras(db_path: Path, result: calibrate_stage.LensCalibration,
-                      options: InitOptions) -> dict[str, database.ImageRecord]:
+@dataclass
+class Written:
+    """What the write stage put into the database."""
+
+    focals: int  # images whose focal length was written
+    priors: int  # cameras marked has_prior_focal_length (write.mark_priors)
+    kept: int  # cameras whose prior (the user's) was kept
+
+
+def write_cameras(db_path: Path, result: calibrate_stage.LensCalibration, options: InitOptions, *,
+                  mark_priors: bool) -> tuple[dict[str, database.ImageRecord], Written]:
     """Shared cameras, focal lengths and radial distortion (k1) into the database, one transaction;
-    the images as they are now."""
+    with `mark_priors` and write.mark_priors, the cameras whose focal is "ok" marked as priors.
+    The images as they are now, and the counts."""
     calib = result.calibration
-    focals = {n: f.focal for n, f in calib.images.items()
-              if f.focal is not None and f.status is not focal_lengths.FocalStatus.PRIOR}
-    k1 = {n: v.k1 for n, v in result.lenses.items() if calib.images[n].status is not focal_lengths.FocalStatus.PRIOR}
-    skipped, images = database.write_calibration(db_path, calib.groups, focals, k1, timeout=options.lock_timeout)
+    prior = focal_lengths.FocalStatus.PRIOR
+    focals = {n: f.focal for n, f in calib.images.items() if f.focal is not None and f.status is not prior}
+    k1 = {n: v.k1 for n, v in result.lenses.items() if calib.images[n].status is not prior}
+    trusted = [n for n, f in calib.images.items() if f.status is focal_lengths.FocalStatus.OK] \
+        if mark_priors and options.write.mark_priors else []
+    before = {rec.camera_id for rec in database.read_images(db_path).values() if rec.has_prior_focal_length}
+    skipped, images = database.write_calibration(db_path, calib.groups, focals, k1, mark_priors=trusted,
+                                                 timeout=options.lock_timeout)
     if skipped:
         logger.info("cameras with a user prior were kept: %s", skipped)
-    return images
+    marked = {rec.camera_id for rec in images.values() if rec.has_prior_focal_length} - before
+    return images, Written(len(focals), len(marked), len(skipped))
 
 
 def build_seed_model(db_path: Path, snap: database.Snapshot, images: dict[str, database.ImageRecord],

@@ -48,8 +48,8 @@ def copy_images(scene, dest, names=None):
 # ------------------------------------------------------------------------------------ bad input
 
 
-def case_missing_folder(tmp_path, scene):
-    return ["--db", tmp_path / "nowhere" / "x.db", "--image_path", copy_images(scene, tmp_path / "im")], "folder"
+def case_missing_folder(tmp_path, scene):  # (a database's missing folder is made: test_console)
+    return ["--db", tmp_path / "x.db", "--image_path", tmp_path / "nowhere"], "image folder"
 
 
 def case_sqlite_not_colmap(tmp_path, scene):

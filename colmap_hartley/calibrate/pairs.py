@@ -106,7 +106,7 @@ def estimate_pairs(snapshot: Snapshot, options: fundamental.FundamentalOptions, 
         else:
             todo.append(pm)
     tasks = [(*verified_matches(snapshot, pm, kappa), options, seed) for pm in todo]
-    with tqdm(total=len(tasks), desc=desc, unit="pair", disable=not progress or not tasks) as bar:
+    with tqdm(total=len(tasks), desc=desc, unit="pair", disable=not progress or not tasks, leave=False) as bar:
         fits = (pool or PairMap()).map(_fit, tasks, progress=lambda: bar.update(1), releases_gil=True)
     for pm, (x1, x2, _, _), fit in zip(todo, tasks, fits):
         if fit is None:

@@ -217,7 +217,7 @@ def _pair_lenses(snap: Snapshot, observed: list[pairs.PairGeometry], o: Distorti
         pd.append(None)
         x1, x2 = pairs.verified_matches(snap, by_pair[(g.name1, g.name2)])
         tasks.append(_LensTask(x1, x2, _size(snap, g.name1), _size(snap, g.name2), o, g.name1, g.name2, g.F, seed))
-    with tqdm(total=len(tasks), desc="lens", unit="pair", disable=not progress or not tasks) as bar:
+    with tqdm(total=len(tasks), desc="lens", unit="pair", disable=not progress or not tasks, leave=False) as bar:
         estimated = iter((pool or PairMap()).map(_distortion_task, tasks, progress=lambda: bar.update(1)))
     return [d if d is not None else next(estimated) for d in pd]
 

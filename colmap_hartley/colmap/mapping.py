@@ -303,7 +303,7 @@ def run_mapping(db_path: Path, image_dir: Path, output: Path, init_rec: pycolmap
         inc = incremental_options(options, num_threads=num_threads, seed=seed, constant_camera_ids=constant,
                                   min_tri_angle=tri_angle, image_names=names)
         bar = tqdm(total=len(images), initial=2 if own_seed else 0, desc=f"mapping ({name})", unit="image",
-                   disable=not progress)
+                   disable=not progress, leave=False)
         try:
             if own_seed:
                 return continue_incremental(db_path, image_dir, output / "init", out, inc,
