@@ -111,9 +111,8 @@ def calibrate_cameras(snap: database.Snapshot, observed: list[pairs.PairGeometry
     calib = result.calibration
     unknown = sorted(n for n, f in calib.images.items() if f.focal is None)
     if unknown:
-        logger.warning("%d of %d images have no identifiable focal length (their pairs are degenerate or "
-                       "ill-conditioned, see report.json); they keep COLMAP's default guess 1.2 x max(w, h) "
-                       "and its bundle adjustment decides", len(unknown), len(images_in))
+        logger.warning("%d of %d images have no identifiable focal length (degenerate or ill-conditioned pairs): "
+                       "they start from COLMAP's guess, 1.2 x max(w, h)", len(unknown), len(images_in))
     return result
 
 
