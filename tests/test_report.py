@@ -34,7 +34,8 @@ VOCABULARIES = (FocalStatus, PairStatus, PrincipalPointSource, DistortionStatus,
 
 
 def _options():
-    return load_options(None, {"export": {"render": False}})
+    # The report's wording, not the claim bound, is under test: "ok" up to a sigma of 10.7 % here.
+    return load_options(None, {"export": {"render": False}, "calibration": {"claim_max_error": 0.3}})
 
 
 @pytest.fixture(scope="module")
@@ -186,9 +187,9 @@ def test_cli_names_the_options_file_and_skipped_files(tmp_path, capsys):
     assert code == 0
     s = json.loads((tmp_path / "out" / "report.json").read_text())["summary"]
     assert s["options_file"] == str(preset)
-    assert s["skipped"] == {"cut.jpg": "truncated JPEG (no end-of-image marker)", "empty.jpg": "missing or empty file"}
-    assert "skipped 2 files: cut.jpg (truncated JPEG (no end-of-image marker)); empty.jpg (missing or empty file)" \
-        in printed
+    cut, empty = "truncated: a JPEG without its end-of-image marker (cut off)", "empty: the file has no bytes"
+    assert s["skipped"] == {"cut.jpg": cut, "empty.jpg": empty}
+    assert f"skipped 2 files: cut.jpg ({cut}); empty.jpg ({empty})" in printed
 
 
 def test_calibrate_of_two_images_says_only_init_makes_their_model(tmp_path):

@@ -269,7 +269,10 @@ def extract(
     db_path, image_path = Path(db_path), Path(image_path)
     result = Extraction()
     names = list_images(image_path) if image_names is None else sorted(set(image_names))
-    good, result.skipped = _usable_files(image_path, names)
+    # Images whose features the database holds already are not read again, nor judged.
+    have = database.names_with_features(db_path) if db_path.exists() else set()
+    good, result.skipped = _usable_files(image_path, [n for n in names if n not in have])
+    good = sorted(good + [n for n in names if n in have])
     database.create_database(db_path)  # whole, or not at all
     # What is still to do is decided inside the lock: a run that waited for another finds it done.
     with database.exclusive_use(db_path, lock_timeout):
