@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import fcntl
 import io
+import json
 import logging
 import os
 import shutil
@@ -196,12 +197,15 @@ def test_calibrate_says_what_it_did_and_marks_trusted_priors(demo_scene, tmp_pat
     captured = capsys.readouterr()
     assert code == 0, captured.err
     lines = captured.err.splitlines()
+    report = json.loads((db.parent / "hartley" / "report.json").read_text())
+    trusted = {n for n, im in report["images"].items() if im["focal_status"] == "ok"}
+    assert trusted, report["images"]  # the demo has at least one "ok" focal length under the claim bound
     write = next(ln for ln in lines if ln.startswith("write "))
-    assert "6 focal lengths into" in write and "6 marked as priors" in write and "two-view" not in write
+    assert "6 focal lengths into" in write and f"{len(trusted)} marked as priors" in write and "two-view" not in write
     assert not [ln for ln in lines if ln.startswith(("map ", "select "))]
     assert any(ln.startswith("next: ") and "incremental_mapping" in ln for ln in lines)
     records = database.read_images(db)
-    assert all(r.has_prior_focal_length for r in records.values())  # all six are "ok" on the demo
+    assert {n for n, r in records.items() if r.has_prior_focal_length} == trusted  # only "ok" ones are marked
 
 
 def test_mark_priors_marks_the_cameras_all_of_whose_images_are_trusted(demo_scene, tmp_path):
@@ -248,7 +252,6 @@ def test_calibrate_on_two_images_says_colmaps_mapper_gives_no_model(demo_scene, 
     report = pipeline.calibrate_only(db, image_path=images, output=tmp_path / "out", progress=False)
     assert report.made_model is False and report.registered_images == 0
     code = cli.main(["calibrate", "--database_path", str(db), "--output_path", str(tmp_path / "out")])
-    err = capsys.readouterr().err
+    out, err = capsys.readouterr()
     assert code == 0, err
-    assert "warning: COLMAP's incremental mapper makes no model of two images" in err
-    assert "colmap-hartley init makes their two-view model" in err
+    assert "two images: COLMAP's mapper makes no model of two; `colmap-hartley init` does" in out

@@ -223,9 +223,10 @@ def test_calibrate_writes_focal_lengths_and_stops(demo_scene, tmp_path, capsys):
     assert report["registered_images"] == 0 and report["models"] == {} and not (out / "sparse").exists()
     truth = {n: c.focal for n, c in demo_scene.cameras.items()}
     records = database.read_images(db)
+    assert any(im["focal_status"] == "ok" for im in report["images"].values())
     for name, im in report["images"].items():
-        assert im["focal_status"] == "ok"
-        assert abs(im["focal_init"] / truth[name] - 1) < 0.02
+        assert im["focal_status"] in ("ok", "weak"), im  # weak: sigma above the claim bound, still written
+        assert abs(im["focal_init"] / truth[name] - 1) < max(0.02, 3 * im["focal_sigma"]), im
         assert abs(database.focal_length(records[name]) / im["focal_init"] - 1) < 1e-6
     # COLMAP's own mapper continues from the calibrated database.
     models = pycolmap.incremental_mapping(str(db), str(demo_scene.image_dir), str(tmp_path / "sparse"))

@@ -141,8 +141,9 @@ def test_corrupt_images_are_skipped_with_a_warning(demo_scene, tmp_path, caplog)
                            options=fast_options(), progress=False).to_json()
     assert report["registered_images"] == 6
     assert "cut.jpg" in caplog.text and "garbage.jpg" in caplog.text
-    assert report["summary"]["skipped"] == {"cut.jpg": "truncated JPEG (no end-of-image marker)",
-                                            "garbage.jpg": "COLMAP could not read it or extract features"}
+    assert report["summary"]["skipped"] == {
+        "cut.jpg": "truncated: a JPEG without its end-of-image marker (cut off)",
+        "garbage.jpg": "not an image: no JPEG, PNG, TIFF, BMP, PNM or WebP header"}
 
 
 # --------------------------------------------------------------------------------- the database
