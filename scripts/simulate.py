@@ -29,15 +29,21 @@ sys.path.insert(0, str(HERE / "sim"))
 sys.path.insert(0, str(HERE.parent))
 
 
-def _score(level: str, seed: int, stratum: str | None) -> dict:
+def _score(level: str, seed: int, stratum: str | None, max_views: int | None = None) -> dict:
+    import dataclasses
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if level == "matches":
+        from collection import draw_spec
         from run_matches import score_collection
     else:
+        from run_images import image_spec as draw_spec
         from run_images import score_collection
-    return score_collection(seed, stratum)
+    if max_views is None:
+        return score_collection(seed, stratum)
+    spec = draw_spec(seed, stratum)
+    return score_collection(seed, stratum, spec=dataclasses.replace(spec, num_views=min(spec.num_views, max_views)))
 
 
 def _done(path: Path) -> set[int]:
@@ -60,7 +66,7 @@ def run(args) -> int:
     seeds = [s for s in range(args.first, args.first + args.count) if s not in _done(out)]
     bar = tqdm(total=len(seeds), desc=f"bench ({args.level})", unit="collection", disable=args.quiet)
     with out.open("a") as fh, ProcessPoolExecutor(args.workers) as pool:
-        futures = {pool.submit(_score, args.level, s, args.stratum): s for s in seeds}
+        futures = {pool.submit(_score, args.level, s, args.stratum, args.max_views): s for s in seeds}
         for fut in as_completed(futures):
             row = fut.result()
             fh.write(json.dumps(row) + "\n")
@@ -86,6 +92,7 @@ def main(argv=None) -> int:
     r.add_argument("--count", type=int, default=100)
     r.add_argument("--first", type=int, default=0, help="first seed")
     r.add_argument("--stratum", default=None, help="only this stratum (default: drawn per collection)")
+    r.add_argument("--max_views", type=int, default=None, help="at most this many views per collection (quick runs)")
     r.add_argument("--workers", type=int, default=2)
     r.add_argument("--out", default="bench/matches.jsonl")
     r.add_argument("-q", "--quiet", action="store_true")

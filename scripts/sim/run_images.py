@@ -59,12 +59,12 @@ def _fin(v):
     return None if v is None or not (isinstance(v, (int, float)) and math.isfinite(v)) else float(v)
 
 
-def score_collection(seed: int, stratum: str | None = None) -> dict:
+def score_collection(seed: int, stratum: str | None = None, spec: Spec | None = None) -> dict:
     """One bench row: the spec, per image the truth and what `init` claimed before and after mapping."""
     from colmap_hartley.colmap.mapping import set_colmap_verbosity
 
     set_colmap_verbosity(False)
-    spec = image_spec(seed, stratum)
+    spec = spec or image_spec(seed, stratum)
     root = Path(tempfile.mkdtemp(prefix=f"bench-{seed}-"))
     t0 = time.perf_counter()
     try:

@@ -16,7 +16,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
-from collection import Collection, draw_spec, make_collection
+from collection import Collection, Spec, draw_spec, make_collection
 
 from colmap_hartley.calibrate import pairs as pairs_stage
 from colmap_hartley.calibrate import stage as calibrate_stage
@@ -112,9 +112,11 @@ def _sharing(col: Collection, images: dict) -> dict:
     return counts
 
 
-def score_collection(seed: int, stratum: str | None = None, options: InitOptions | None = None) -> dict:
-    """One bench row for the collection of `seed` (see the module docstring)."""
-    spec = draw_spec(seed, stratum)
+def score_collection(seed: int, stratum: str | None = None, options: InitOptions | None = None,
+                     spec: Spec | None = None) -> dict:
+    """One bench row for the collection of `seed` (see the module docstring); `spec` instead of the
+    drawn one (the tests' small cases with known answers)."""
+    spec = spec or draw_spec(seed, stratum)
     t0 = time.perf_counter()
     col = make_collection(spec)
     t1 = time.perf_counter()
