@@ -52,22 +52,52 @@ def claim_table(rows: list[dict], key="focal", sigma="sigma", status="status") -
     return table
 
 
+def _camera_key(im: dict) -> tuple:
+    """One camera in truth: the same physical camera, size, crop, resize and focal (run_matches' key)."""
+    return (im["camera"], im["width"], im["height"], im["cropped"], im["resized"], round(im["true_focal"], 6))
+
+
 def sharing_table(rows: list[dict]) -> list[dict]:
-    """Camera sharing over pairs of images of one size: false merges among different cameras, missed
-    merges among images of one camera."""
+    """Camera sharing over pairs of images of one size. A merge on evidence (both images have a focal):
+    false when they are different cameras in truth. A merge of images with no focal at all is the fallback
+    "one camera assumed, bundle adjustment decides", counted apart. Missed: one camera in truth, apart."""
     acc = defaultdict(lambda: defaultdict(int))
     for r in rows:
-        for k, v in r.get("sharing", {}).items():
-            acc[r["spec"]["stratum"]][k] += v
-            acc["all"][k] += v
+        items = [im for _, im in sorted(r["images"].items())]
+        for i, ia in enumerate(items):
+            for ib in items[i + 1:]:
+                if (ia["width"], ia["height"]) != (ib["width"], ib["height"]):
+                    continue
+                same = _camera_key(ia) == _camera_key(ib)
+                merged = ia.get("group") is not None and ia.get("group") == ib.get("group")
+                evidence = ia.get("focal") is not None and ib.get("focal") is not None
+                kind = ("merged" if evidence else "assumed") if merged else "apart"
+                for k in (r["spec"]["stratum"], "all"):
+                    acc[k][f"{'same' if same else 'diff'}_{kind}"] += 1
     out = []
     for stratum in sorted(k for k in acc if k != "all") + ["all"]:
         a = acc[stratum]
-        diff, same = a["diff_merged"] + a["diff_apart"], a["same_merged"] + a["same_apart"]
+        diff = a["diff_merged"] + a["diff_apart"] + a["diff_assumed"]
+        same = a["same_merged"] + a["same_apart"] + a["same_assumed"]
         out.append({"stratum": stratum, "different_pairs": diff,
                     "false_merge_rate": a["diff_merged"] / diff if diff else None,
+                    "assumed_one_camera_rate": a["diff_assumed"] / diff if diff else None,
                     "same_pairs": same, "missed_merge_rate": a["same_apart"] / same if same else None})
     return out
+
+
+def status_table(rows: list[dict]) -> list[dict]:
+    """Per stratum the share of images of each status before mapping."""
+    acc = defaultdict(lambda: defaultdict(int))
+    for r in rows:
+        for im in r["images"].values():
+            st = str(im.get("status")).split(":")[0]
+            for k in (r["spec"]["stratum"], "all"):
+                acc[k][st] += 1
+                acc[k]["images"] += 1
+    names = ("ok", "shared", "weak", "unidentifiable", "no pair")
+    return [{"stratum": k, "images": a["images"], **{n: a[n] / a["images"] for n in names}}
+            for k, a in sorted(acc.items(), key=lambda kv: (kv[0] == "all", kv[0]))]
 
 
 def lens_table(rows: list[dict], significant: float = 0.02) -> list[dict]:
@@ -133,7 +163,8 @@ def markdown(table: list[dict], pct: tuple[str, ...] = ()) -> str:
     return "\n".join(lines) + "\n"
 
 
-PCT = ("claims_per_image", "coverage_2sigma", "off_10pct", "median_err", "median_sigma", "false_merge_rate",
+PCT = ("ok", "shared", "weak", "unidentifiable", "no pair", "assumed_one_camera_rate",
+       "claims_per_image", "coverage_2sigma", "off_10pct", "median_err", "median_sigma", "false_merge_rate",
        "missed_merge_rate", "missed_rate", "false_rate", "usable_off_10pct", "usable_outside_3sigma")
 
 
@@ -167,7 +198,9 @@ def _plot(rows: list[dict], path: Path) -> None:
 def write_report(rows: list[dict], out: Path) -> dict:
     """bench.md (the tables), bench.json (the same numbers) and sigma.png under `out`."""
     out.mkdir(parents=True, exist_ok=True)
-    tables = {"focal before mapping (ok)": claim_table(rows), "camera sharing": sharing_table(rows),
+    tables = {"focal before mapping (ok)": claim_table(rows), "statuses": status_table(rows),
+              "focal before mapping (every value, ok or weak)": claim_table(rows, status=None),
+              "camera sharing": sharing_table(rows),
               "lens": lens_table(rows), "pairs": pair_table(rows)}
     if any("focal_final_sigma" in im for r in rows for im in r["images"].values()):
         tables["focal after mapping"] = claim_table(rows, "focal_final", "focal_final_sigma", None)
