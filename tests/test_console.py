@@ -255,3 +255,23 @@ def test_calibrate_on_two_images_says_colmaps_mapper_gives_no_model(demo_scene, 
     out, err = capsys.readouterr()
     assert code == 0, err
     assert "two images: COLMAP's mapper makes no model of two; `colmap-hartley init` does" in out
+
+
+@pytest.mark.slow
+def test_four_copies_of_one_photo_claim_nothing_and_calibrate_warns(demo_scene, tmp_path, capsys):
+    """No motion at all: no focal claimed, none written (COLMAP's guess stays), and calibrate warns."""
+    from colmap_hartley.colmap import database
+
+    images = tmp_path / "images"
+    images.mkdir()
+    for name in ("a.png", "b.png", "c.png", "d.png"):
+        shutil.copy(demo_scene.image_dir / "view_02.png", images / name)
+    db = tmp_path / "p.db"
+    code = cli.main(["calibrate", "--database_path", str(db), "--image_path", str(images)])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert "warning: no focal length could be recovered" in err, err
+    report = json.loads((tmp_path / "hartley" / "report.json").read_text())
+    assert all(im["focal_status"] not in ("ok", "weak", "shared") for im in report["images"].values()), report
+    guess = 1.2 * max(report["images"]["a.png"]["width"], report["images"]["a.png"]["height"])
+    assert all(database.focal_length(r) == pytest.approx(guess) for r in database.read_images(db).values())

@@ -77,7 +77,8 @@ def triangulate(R: np.ndarray, t: np.ndarray, y1: np.ndarray, y2: np.ndarray) ->
     ], axis=1)
     A /= np.linalg.norm(A, axis=2, keepdims=True)
     Xh = np.linalg.svd(A)[2][:, -1]
-    return Xh[:, :3] / Xh[:, 3:4]
+    with np.errstate(divide="ignore", invalid="ignore"):  # a ray along the baseline: a point at infinity
+        return Xh[:, :3] / Xh[:, 3:4]
 
 
 def _depths(R, t, y1, y2):
@@ -109,7 +110,8 @@ def pose_from_essential(E: np.ndarray, y1: np.ndarray, y2: np.ndarray):
         return None
     R, t = best
     X = triangulate(R, t, y1, y2)
-    in_front = (X[:, 2] > 0) & ((X @ R.T + t)[:, 2] > 0)
+    with np.errstate(invalid="ignore"):  # points at infinity are not in front
+        in_front = (X[:, 2] > 0) & ((X @ R.T + t)[:, 2] > 0)
     return R, t, X, in_front
 
 
