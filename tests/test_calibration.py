@@ -286,3 +286,39 @@ def test_evaluate_pair_reports_too_small_an_angle():
                                       min_angle_deg=90.0, max_homography_ratio=0.9, max_error=1.0, h_ratio=0.0)
     assert cand.verdict is initial_pair.Verdict.SMALL_ANGLE and cand.score == 0.0
     assert "< 90.0 deg" in cand.verdict_text
+
+
+def _pairs_with_excess(focals: dict[str, float], reported: float, excess: float, rng) -> list[PairEstimate]:
+    """Every pair's log f off by its reported sigma and by a further `excess` the bootstrap does not see."""
+    names = sorted(focals)
+    out = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            la, lb = (np.log(focals[n]) + rng.normal(0, reported) + rng.normal(0, excess) for n in (a, b))
+            out.append(_estimate(a, b, float(np.exp(la)), float(np.exp(lb)), sigma=reported, rho=0.0))
+    return out
+
+
+@pytest.mark.parametrize("excess", [0.0, 0.03])
+def test_pair_misfit_finds_the_excess_and_its_sigma_covers(excess):
+    """The Paule-Mandel variance: near the true excess (0 when the bootstraps tell the truth), and the
+    fit's sigma then covers its error (2 sigma about 95 % of the time; without the misfit term the
+    bootstraps' 1 % would leave a 3 % excess uncovered)."""
+    focals = {f"im{i}": 800.0 + 90 * i for i in range(8)}
+    group_of = {n: i for i, n in enumerate(sorted(focals))}
+    taus, z, z_plain = [], [], []
+    for seed in range(40):
+        est = _pairs_with_excess(focals, 0.01, excess, np.random.default_rng(seed))
+        fit = focal_fit.fit_focals(est, group_of, {}, misfit=True)
+        plain = focal_fit.fit_focals(est, group_of, {})
+        assert np.isfinite(fit.tau)
+        taus.append(fit.tau)
+        for n, g in group_of.items():
+            z.append(abs(np.log(fit.focal[g] / focals[n])) / fit.sigma[g])
+            z_plain.append(abs(np.log(plain.focal[g] / focals[n])) / plain.sigma[g])
+    if excess == 0:
+        assert np.median(taus) < 0.004, np.median(taus)
+    else:
+        assert 0.6 * excess < np.median(taus) < 1.4 * excess, np.median(taus)
+        assert np.mean(np.array(z_plain) <= 2) < 0.85  # the bootstraps alone do not cover it
+    assert np.mean(np.array(z) <= 2) >= 0.88, np.mean(np.array(z) <= 2)

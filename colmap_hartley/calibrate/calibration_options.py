@@ -55,6 +55,9 @@ class CalibrationOptions:
     min_shared_agreement: float = 0.5
     # How far the fit's weights are drawn from each pair's own spread toward the typical pair's (0: none).
     pair_sigma_shrink: float = 0.0
+    # Pairs that disagree beyond their bootstraps share errors no bootstrap sees: a variance common to all
+    # pairs, estimated from that disagreement, is added to each (random effects; off: the bootstraps alone).
+    pair_misfit: bool = True
     # Smallest relative spread of a pair's focal lengths: the bootstrap cannot see every error (pp, distortion).
     min_pair_sigma: float = 0.003
     # Focal lengths outside [min, max] x the larger image side are implausible for any camera.

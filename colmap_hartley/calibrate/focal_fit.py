@@ -26,7 +26,8 @@ class GroupFit:
     chi2: float  # robust chi-square of the fit
     dof: int
     weights: np.ndarray  # IRLS weight of each usable pair
-    sigma_noise: dict[int, float] = field(default_factory=dict)  # match noise alone
+    sigma_noise: dict[int, float] = field(default_factory=dict)  # match noise (and the pairs' misfit) alone
+    tau: float = 0.0  # the std every pair has beyond its bootstrap (`misfit`)
 
 
 @dataclass
@@ -112,6 +113,42 @@ def _irls(d: _Design, iterations: int, cauchy: float) -> tuple[np.ndarray, np.nd
     return theta, w, d2
 
 
+def _between_pair_variance(d: _Design, theta: np.ndarray, steps: int = 30) -> float:
+    """tau^2, the variance every pair's log f has beyond its bootstrap (errors the resampling of one pair's
+    inliers cannot see: lens, principal point, the scene's bias), from the pairs' disagreement with the fit:
+    the tau^2 at which the median pair's Mahalanobis distance under S_p + tau^2 I is what two degrees of
+    freedom give (a robust Paule-Mandel estimate: the wrong pairs do not set it), by bisection in log
+    tau^2; 0 when the pairs agree within their bootstraps."""
+    r = d.predicted(theta) - d.meas
+    cov = np.linalg.inv(d.info)
+    expected = 2 * np.log(2) * max(2 * len(d.use) - d.size, 1) / (2 * len(d.use))  # chi2(2)'s median
+
+    def excess(tau2: float) -> float:
+        d2 = np.einsum("pi,pij,pj->p", r, np.linalg.inv(cov + tau2 * np.eye(2)), r)
+        return float(np.median(d2)) - expected
+
+    if len(d.use) < 2 or excess(0.0) <= 0:
+        return 0.0
+    lo, hi = np.log(1e-10), np.log(1.0)  # tau from 0.001 % to 100 % of the focal
+    if excess(1.0) > 0:
+        return 1.0
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if excess(float(np.exp(mid))) > 0 else (lo, mid)
+    return float(np.exp(hi))
+
+
+def _sandwich(d: _Design, w: np.ndarray, Hinv: np.ndarray, tau2: float) -> np.ndarray:
+    """cov of theta when each pair's true covariance is S_p + tau^2 I but the fit weighs it by w_p S_p^-1:
+    H^-1 (sum_p A_p^T M_p (S_p + tau^2 I) M_p A_p) H^-1, M_p = w_p S_p^-1 (the weights, and so the
+    focal lengths, stay the bootstraps')."""
+    M = w[:, None, None] * d.info
+    meat_blocks = np.einsum("pij,pjk->pik", M, np.linalg.inv(d.info) + tau2 * np.eye(2))
+    meat_blocks = np.einsum("pij,pjk->pik", meat_blocks, M)
+    meat, _ = pair_blocks.normal_equations(d.slot, meat_blocks, np.zeros((len(d.use), 2)), d.size)
+    return Hinv @ meat @ Hinv
+
+
 def _with_nuisances(cov: np.ndarray, d: _Design, Hinv: np.ndarray, w: np.ndarray, nuisances: list[Nuisance]
                     ) -> np.ndarray:
     """`cov` of theta plus each nuisance's covariance propagated into theta.
@@ -138,7 +175,7 @@ def _with_nuisances(cov: np.ndarray, d: _Design, Hinv: np.ndarray, w: np.ndarray
 
 def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: dict[int, float],
                nuisances: list[Nuisance] = (), iterations: int = 20, cauchy: float = 3.0,
-               shrink: float = 0.0) -> GroupFit:
+               shrink: float = 0.0, misfit: bool = False) -> GroupFit:
     """Generalised least squares of log f over the usable pairs, one unknown per free group.
 
     Each usable pair p between groups a and b measures (log f_a, log f_b) = (l1, l2) with the
@@ -146,7 +183,9 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     with Cauchy weights w_p on the Mahalanobis distance (IRLS). Groups in `fixed` (user priors,
     log f known) enter as constants. Groups reached by no usable pair are left out of the result.
 
-    The weights come from the bootstrap (match noise) only. Each nuisance (principal points,
+    The weights come from the bootstrap (match noise) only. With `misfit`, the sigma also counts a
+    variance common to all pairs that their disagreement beyond the bootstraps calls for
+    (`_between_pair_variance`, through the sandwich `_sandwich`). Each nuisance (principal points,
     distortion) is propagated through the same linear solution and added to the reported sigma:
     an error of one image's principal point moves all of its pairs together, which the fit must
     not count as independent evidence.
@@ -162,12 +201,16 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     dof = max(2 * len(use) - d.size, 1)
     chi2 = float(np.sum(w * d2))
     Hinv = np.linalg.pinv(H)
-    cov_theta = Hinv * max(1.0, chi2 / dof)  # scatter beyond the bootstraps widens it
+    tau2 = _between_pair_variance(d, theta) if misfit else 0.0
+    if misfit:
+        cov_theta = _sandwich(d, w, Hinv, tau2)
+    else:
+        cov_theta = Hinv * max(1.0, chi2 / dof)  # scatter beyond the bootstraps widens it
     sig_noise = np.sqrt(np.maximum(np.diag(cov_theta), 0.0))
     if nuisances:
         cov_theta = _with_nuisances(cov_theta, d, Hinv, w, nuisances)
     sig = np.sqrt(np.maximum(np.diag(cov_theta), 0.0))
     return GroupFit({g: float(np.exp(theta[i])) for g, i in index.items()},
                     {g: float(sig[i]) for g, i in index.items()}, chi2, dof, w,
-                    {g: float(sig_noise[i]) for g, i in index.items()})
+                    {g: float(sig_noise[i]) for g, i in index.items()}, float(np.sqrt(tau2)))
 

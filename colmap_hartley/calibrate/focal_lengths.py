@@ -75,7 +75,8 @@ def _fit_cameras(groups: list[list[str]], estimates: list[PairEstimate], images:
     group_of = {n: g for g, members in enumerate(groups) for n in members}
     fixed = {group_of[n]: images[n].prior_focal for n in images if images[n].prior_focal is not None}
     fit = fit_focals(estimates, group_of, fixed, [principal_point_nuisance(estimates, group_of, pp_sigma),
-                                                  *nuisances], shrink=options.pair_sigma_shrink)
+                                                  *nuisances], shrink=options.pair_sigma_shrink,
+                     misfit=options.pair_misfit)
     return _Cameras(groups, group_of, fit)
 
 
