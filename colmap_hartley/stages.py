@@ -237,7 +237,8 @@ def final_sigmas(result: mapping.MappingResult, chosen: model_selection.Selectio
     if best is None or best.num_reg_images() < 2:
         return {}
     freed = set(chosen.freed) if chosen is not None else set()
-    return model_sigmas(best, options.selection, num_threads=options.num_threads, free_principal_points=freed)
+    return model_sigmas(best, options.selection, num_threads=options.num_threads, free_principal_points=freed,
+                        pp_prior=options.calibration.principal_point_sigma)
 
 
 def export_model(rec: pycolmap.Reconstruction, output: Path, options: InitOptions, caption: list[str] = (),

@@ -335,3 +335,24 @@ def test_selection_records_keep_the_report_keys():
                                                 "refine_principal_point", "seconds"]
     assert list(sel.to_json()["outliers_removed"][0]) == ["stage", "observations", "removed", "sigma_px", "bound_px",
                                                           "points_before", "points_after"]
+
+
+def test_a_focal_held_at_the_centre_has_the_conditional_sigma_plus_the_prior_it_carries():
+    """Monte Carlo of the linear-Gaussian case: the estimate (f, cx, cy) ~ N(truth, C), the true principal
+    point ~ N(centre, prior) per axis, the model's focal = the one that fits the centre. Its error's
+    variance is what `_held_focal_variance` says (within 5 %), also where C_pp is small (an 11-image
+    model pins the point: the marginal sigma would say 4x too little)."""
+    from colmap_hartley.selection.uncertainty import _held_focal_variance
+
+    rng = np.random.default_rng(0)
+    for c_pp, prior in ((0.04, 1.0), (4.0, 1.0), (1.0, 0.0)):
+        C = np.array([[1.0, 0.15, -0.1], [0.15, c_pp, 0.0], [-0.1, 0.0, c_pp]]) * 1e-2
+        C[0, 0] = max(C[0, 0], 1.5 * (C[0, 1:] @ np.linalg.solve(C[1:, 1:], C[1:, 0])))  # positive definite
+        n = 200_000
+        est = rng.multivariate_normal(np.zeros(3), C, n)  # (f, cx, cy) - truth
+        true_pp = rng.normal(0, math.sqrt(prior * 1e-2), (n, 2))  # relative to the centre
+        g = np.linalg.solve(C[1:, 1:], C[1:, 0])
+        # f at the centre: the estimate moved along its regression from the estimated point to the centre
+        err = est[:, 0] + (-(est[:, 1:] + true_pp)) @ g
+        expected = _held_focal_variance(C, [0], [1, 2], prior * 1e-2)
+        assert np.var(err) == pytest.approx(expected, rel=0.05), (c_pp, prior)

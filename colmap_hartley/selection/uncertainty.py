@@ -3,9 +3,11 @@ where free) from COLMAP's bundle-adjustment covariance at the final model, scale
 model's own residuals show.
 
 The principal point is a variable of the covariance problem for every camera of a model of three or more
-images, so a focal sigma includes what an unknown principal point adds, also where the model holds it at
-the centre (a real camera's is not exactly there); two views cannot separate a principal point from the
-relative pose, so theirs is held fixed. Coverage on the simulation bench: docs/reliability.md.
+images. Where the model frees it, the focal sigma is the marginal one; where it holds it at the centre (a
+real camera's is not exactly there), the model's focal is the one that fits the centre, so its sigma is
+the conditional one plus the principal-point prior carried by the regression of the focal on the point.
+Two views cannot separate a principal point from the relative pose, so theirs is held fixed. Coverage on
+the shared sets: docs/reliability.md.
 """
 
 from __future__ import annotations
@@ -42,10 +44,25 @@ def _noise_sigma(rec: pycolmap.Reconstruction, num_intrinsics: int) -> float:
     return math.sqrt(float(np.sum(res[ok] ** 2)) / max(dof, 1))
 
 
+def _held_focal_variance(c: np.ndarray, f_rows: list[int], p_rows: list[int], prior_var: float) -> float:
+    """Var of log f (times f^2) for a focal estimated with the principal point held at the centre: the
+    conditional variance given the principal point, plus the prior's variance (the true point's distance
+    from the centre) carried by the regression of f on the point (g = C_fp C_pp^-1)."""
+    f_var = float(np.mean([c[r, r] for r in f_rows]))
+    C_fp = np.mean(c[np.ix_(f_rows, p_rows)], axis=0)
+    C_pp = c[np.ix_(p_rows, p_rows)]
+    try:
+        g = np.linalg.solve(C_pp, C_fp)
+    except np.linalg.LinAlgError:
+        return f_var
+    return max(f_var - float(g @ C_fp), 0.0) + prior_var * float(g @ g)
+
+
 def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num_threads: int,
-                 free_principal_points: set[int] = frozenset()) -> dict[int, CameraSigma]:
+                 free_principal_points: set[int] = frozenset(), pp_prior: float = 0.0) -> dict[int, CameraSigma]:
     """camera_id -> its sigmas in `rec` as it is (no refinement); {} when the covariance fails (a
-    degenerate model). `free_principal_points`: the cameras whose principal point the model frees."""
+    degenerate model). `free_principal_points`: the cameras whose principal point the model frees; the
+    others are held at the centre, which is `pp_prior` x the larger side off per axis (one std)."""
     pp_nuisance = rec.num_reg_images() >= options.pp_min_images
     cov = intrinsic_covariance(rec, principal_point_free=pp_nuisance, options=options, num_threads=num_threads)
     if not cov:
@@ -61,10 +78,16 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
             continue
         f_rows = [idx.index(i) for i in cam.focal_length_idxs()]
         focal = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
-        f_sigma = noise * math.sqrt(max(float(np.mean([c[r, r] for r in f_rows])), 0.0)) / focal
+        f_var = max(float(np.mean([c[r, r] for r in f_rows])), 0.0)
         pp = None
-        if pp_nuisance and cid in free_principal_points:
+        if pp_nuisance:
             rows = [idx.index(i) for i in cam.principal_point_idxs()]
-            pp = tuple(noise * math.sqrt(max(float(c[r, r]), 0.0)) for r in rows)
+            if cid in free_principal_points:
+                pp = tuple(noise * math.sqrt(max(float(c[r, r]), 0.0)) for r in rows)
+            elif pp_prior > 0:
+                # held at the centre: the model's focal is the one that fits that point, not the best one
+                prior_var = (pp_prior * max(cam.width, cam.height) / noise) ** 2
+                f_var = _held_focal_variance(c, f_rows, rows, prior_var)
+        f_sigma = noise * math.sqrt(f_var) / focal
         out[int(cid)] = CameraSigma(int(cid), f_sigma, pp, noise)
     return out
