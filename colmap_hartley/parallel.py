@@ -26,7 +26,7 @@ import queue
 import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 
 from colmap_hartley import workers
 
@@ -95,9 +95,10 @@ class PairMap:
     """``map(fn, tasks)``: ``[fn(t) for t in tasks]``, over `workers` processes when worth it. Use as a
     context manager (or call `close`) to end the children."""
 
-    def __init__(self, workers: int = 1, *, min_tasks: int = 200):
+    def __init__(self, workers: int = 1, *, min_tasks: int = 200, executor: Executor | None = None):
         self.workers = max(1, int(workers))
         self.min_tasks = min_tasks
+        self.executor = executor  # a user's (e.g. a Dask or Ray cluster's): every map goes there
         self._children: list[_Worker] = []
 
     def __enter__(self) -> PairMap:
@@ -111,6 +112,8 @@ class PairMap:
         """`fn` (a module-level function) over `tasks`, in order; `progress()` after each result.
         `releases_gil`: the tasks spend most of their time outside Python's lock (threads pay)."""
         tasks = tasks if isinstance(tasks, Sequence) else list(tasks)
+        if self.executor is not None:
+            return self._on_executor(fn, tasks, progress)
         if self.workers == 1 or len(tasks) < 2:
             return self._serial(fn, tasks, progress)
         if len(tasks) < self.min_tasks and not self._children:
@@ -184,6 +187,23 @@ class PairMap:
             pool.shutdown(wait=True, cancel_futures=True)
             cv2.setNumThreads(threads)
 
+    def _on_executor(self, fn: Callable, tasks: Sequence, progress: Callable[[], None] | None) -> list:
+        """The map on the given `concurrent.futures.Executor`, in chunks (one round trip per chunk), in order."""
+        size = max(1, min(8, len(tasks) // 16))
+        futures = [self.executor.submit(_run_chunk, fn, list(tasks[i:i + size])) for i in range(0, len(tasks), size)]
+        out: list = []
+        try:
+            for fut in futures:
+                for value in fut.result():
+                    out.append(value)
+                    if progress is not None:
+                        progress()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+        return out
+
     @staticmethod
     def _serial(fn: Callable, tasks: Sequence, progress: Callable[[], None] | None) -> list:
         out = []
@@ -197,6 +217,15 @@ class PairMap:
         for w in self._children:
             w.close()
         self._children = []
+
+
+def _run_chunk(fn: Callable, chunk: list) -> list:
+    """A chunk of tasks on an executor's worker, on one OpenCV and one BLAS thread (as our own children)."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    with one_blas_thread():
+        return [fn(t) for t in chunk]
 
 
 def _serve() -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -110,7 +111,8 @@ def _scene(run: Run, folder: Path, snap: database.Snapshot, timings: Timings, *,
 
 
 def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bool, progress: bool, *,
-         reconstruct: bool, options_file: str | Path | None = None) -> Report | CollectionReport:
+         reconstruct: bool, options_file: str | Path | None = None,
+         executor: Executor | None = None) -> Report | CollectionReport:
     options = options or InitOptions()
     db_path, output = Path(db_path), Path(output)
     image_path = Path(image_path) if image_path is not None else None
@@ -126,8 +128,8 @@ def _run(db_path, image_path, output, options: InitOptions | None, overwrite: bo
     # The renderer starts now and waits: its start overlaps with the stages before the export.
     worker = RenderWorker(options.export.width, options.export.height) \
         if reconstruct and options.export.render else None
-    run = Run(db_path, image_path, output, options, progress, reconstruct, PairMap(options.num_threads), worker,
-              timings, backup, options_file)
+    pool = PairMap(options.num_threads, executor=executor)
+    run = Run(db_path, image_path, output, options, progress, reconstruct, pool, worker, timings, backup, options_file)
     try:
         with one_blas_thread():  # numpy's work here is small matrices (see parallel.one_blas_thread)
             return _stages(run)
@@ -215,18 +217,22 @@ def _collection(run: Run, groups, reports: list[Report | None], failures: dict[i
 
 def init(db_path: str | Path, *, image_path: str | Path | None = None, output: str | Path = "hartley",
          options: InitOptions | None = None, overwrite: bool = False, progress: bool = True,
-         options_file: str | Path | None = None) -> Report | CollectionReport:
+         options_file: str | Path | None = None, executor: Executor | None = None) -> Report | CollectionReport:
     """Run the whole stage; returns the report (also written to OUTPUT/report.json): a `Report` when
     the images make one scene, else a `CollectionReport` over the scenes (each in OUTPUT/scene<i>).
-    `options_file`: the preset `options` were read from, named in the report."""
+    `options_file`: the preset `options` were read from, named in the report. `executor`: a
+    `concurrent.futures.Executor` (a Dask client's `get_executor()`, a Ray or process pool) for the
+    per-pair maps (robust F, lens, its Jacobians) instead of this machine's worker processes."""
     return _run(db_path, image_path, output, options, overwrite, progress, reconstruct=True,
-                options_file=options_file)
+                options_file=options_file, executor=executor)
 
 
 def calibrate_only(db_path: str | Path, *, image_path: str | Path | None = None, output: str | Path = "hartley",
                    options: InitOptions | None = None, overwrite: bool = False, progress: bool = True,
-                   options_file: str | Path | None = None) -> Report | CollectionReport:
+                   options_file: str | Path | None = None,
+                   executor: Executor | None = None) -> Report | CollectionReport:
     """The stages up to writing the focal lengths (and shared cameras) into the database, and the
-    report: for COLMAP's or GLOMAP's own mapper, or hloc, to continue from the database."""
+    report: for COLMAP's or GLOMAP's own mapper, or hloc, to continue from the database. `executor`: as
+    for `init`."""
     return _run(db_path, image_path, output, options, overwrite, progress, reconstruct=False,
-                options_file=options_file)
+                options_file=options_file, executor=executor)

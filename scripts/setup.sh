@@ -25,7 +25,7 @@ command -v "$py" >/dev/null 2>&1 || py=python3
 [ -x .venv/bin/python ] || "$py" -m venv .venv
 
 spec="."
-[ "$extras" = "test" ] && spec=".[test,bench]"
+[ "$extras" = "test" ] && spec=".[test,bench,cluster]"
 stamp=".setup-stamp-${extras:-tool}"
 # Reinstall only when the project's requirements changed since the last successful set-up.
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then

@@ -130,3 +130,66 @@ def test_a_caller_script_without_a_main_guard_is_not_run_again(tmp_path):
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == str(sum(abs(x) for x in range(-50, 50)))
     assert marker.read_text() == "run\n"
+
+
+def _calibration(report) -> dict:
+    return {n: (im["focal_init"], im["focal_sigma"], im["focal_status"], im["k1_init"])
+            for n, im in report.to_json()["images"].items()}
+
+
+@pytest.fixture(scope="module")
+def local_calibration(demo_scene, tmp_path_factory):
+    """The demo's features and matches (a database to copy) and its calibration on this machine's pool."""
+    import shutil
+
+    from colmap_hartley import pipeline
+    from colmap_hartley.colmap import features, matching
+    from colmap_hartley.options import load_options
+
+    root = tmp_path_factory.mktemp("local")
+    opts = load_options(None, {"num_threads": 2})
+    features.extract(root / "features.db", demo_scene.image_dir, opts.features, num_threads=2,
+                     lock_timeout=opts.lock_timeout)
+    matching.match(root / "features.db", opts.matching, num_threads=2, seed=0, lock_timeout=opts.lock_timeout)
+    shutil.copy(root / "features.db", root / "db.db")
+    report = pipeline.calibrate_only(root / "db.db", output=root / "out", options=opts, progress=False)
+    return root / "features.db", _calibration(report)
+
+
+def _on(executor, local, tmp_path):
+    import shutil
+
+    from colmap_hartley import pipeline
+    from colmap_hartley.options import load_options
+
+    db = tmp_path / "db.db"
+    shutil.copy(local[0], db)
+    report = pipeline.calibrate_only(db, output=tmp_path / "out", options=load_options(None, {"num_threads": 2}),
+                                     progress=False, executor=executor)
+    return _calibration(report)
+
+
+@pytest.mark.slow
+def test_the_per_pair_maps_on_a_process_pool_executor_give_the_local_result(local_calibration, tmp_path):
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    class Counting(ProcessPoolExecutor):
+        submitted = 0
+
+        def submit(self, *args, **kwargs):
+            Counting.submitted += 1
+            return super().submit(*args, **kwargs)
+
+    with Counting(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        assert _on(pool, local_calibration, tmp_path) == local_calibration[1]
+    assert Counting.submitted >= 3  # robust F, the lens and its Jacobians went there
+
+
+@pytest.mark.slow
+def test_the_per_pair_maps_on_a_local_dask_cluster_give_the_local_result(local_calibration, tmp_path):
+    distributed = pytest.importorskip("distributed", reason="dask.distributed is not installed (pip install "
+                                                             "'dask[distributed]')")
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+    with cluster, distributed.Client(cluster) as client:
+        assert _on(client.get_executor(), local_calibration, tmp_path) == local_calibration[1]
