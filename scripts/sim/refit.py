@@ -19,7 +19,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parents[1]))
 
-from bench_report import PCT, claim_table, markdown  # noqa: E402
+from bench_report import PCT, claim_table, markdown, status_table  # noqa: E402
 
 from colmap_hartley.calibrate import stage as calibrate_stage  # noqa: E402
 from colmap_hartley.options import load_options  # noqa: E402
@@ -61,6 +61,7 @@ def main() -> None:
     p.add_argument("cache")
     p.add_argument("--set", nargs="*", default=[], help="option overrides, table.key=value")
     p.add_argument("--limit", type=int)
+    p.add_argument("--all_tables", action="store_true", help="also the statuses and every value against its sigma")
     args = p.parse_args()
     over: dict = {}
     for item in args.set:
@@ -69,7 +70,10 @@ def main() -> None:
         over.setdefault(table, {})[name] = _value(value)
     options = load_options(None, over)
     rows = [refit_row(c, options) for c in load(Path(args.cache), args.limit)]
-    print(markdown(claim_table(rows), PCT))
+    print("ok claims\n\n" + markdown(claim_table(rows), PCT))
+    if args.all_tables:
+        print("statuses\n\n" + markdown(status_table(rows), PCT))
+        print("every value, ok or weak\n\n" + markdown(claim_table(rows, status=None), PCT))
     e = [abs(math.log(im["focal"] / im["true_focal"])) for r in rows for im in r["images"].values()
          if im["status"] == "ok"]
     print(f"{len(rows)} collections, {len(e)} ok claims, {np.mean(np.array(e) > math.log(1.1)):.2%} over 10 %")
