@@ -86,10 +86,11 @@ def _table(report: Report, truth: dict[str, float] | None, verbose: bool) -> lis
     """One line per image: the focal before and after mapping, its sigma and its status code (the
     detail under `verbose`); the diagnostics of pairs, cameras and the initial pair under `verbose`."""
     after = report.made_model
-    head = f"{'image':<24} {'focal_init':>10} {'sigma':>6}" + (f" {'focal_final':>11}" if after else "") + "  status"
+    head = f"{'image':<24} {'focal_init':>10} {'sigma':>6}" + (f" {'focal_final':>11} {'sigma':>6}" if after else "") \
+        + "  status"
     if truth:
         head = (f"{'image':<24} {'true':>8} {'focal_init':>10} {'err':>6} {'sigma':>6}"
-                + (f" {'focal_final':>11} {'err':>6}" if after else "") + "  status")
+                + (f" {'focal_final':>11} {'err':>6} {'sigma':>6}" if after else "") + "  status")
     lines = [head]
     for name, im in sorted(report.images.items()):
         known = im.focal_sigma is not None and math.isfinite(im.focal_sigma)
@@ -98,14 +99,17 @@ def _table(report: Report, truth: dict[str, float] | None, verbose: bool) -> lis
         if after and not im.registered:
             status += ", not registered"
         final = f" {_fmt(im.focal_final):>11}" if after else ""
+        # after mapping: the model's own sigma for the camera's focal (`selection.uncertainty`)
+        sig2 = f" {_fmt(None if im.final_sigma is None else 100 * im.final_sigma.focal, '{:.2f}%'):>6}"
         if truth:
             f = truth.get(name)
             e1 = None if (f is None or im.focal_init is None) else 100 * (im.focal_init / f - 1)
             e2 = None if (f is None or im.focal_final is None) else 100 * (im.focal_final / f - 1)
-            final = f"{final} {_fmt(e2, '{:+.1f}%'):>6}" if after else ""
+            final = (f"{final} {_fmt(e2, '{:+.1f}%'):>6}" + sig2) if after else ""
             lines.append(f"{name[:24]:<24} {_fmt(f):>8} {_fmt(im.focal_init):>10} {_fmt(e1, '{:+.1f}%'):>6} "
                          f"{sig:>6}{final}  {status}")
         else:
+            final += sig2 if after else ""
             lines.append(f"{name[:24]:<24} {_fmt(im.focal_init):>10} {sig:>6}{final}  {status}")
     if verbose:
         lines += _diagnostics(report)
