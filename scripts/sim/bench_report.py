@@ -57,10 +57,13 @@ def _camera_key(im: dict) -> tuple:
     return (im["camera"], im["width"], im["height"], im["cropped"], im["resized"], round(im["true_focal"], 6))
 
 
-def sharing_table(rows: list[dict]) -> list[dict]:
-    """Camera sharing over pairs of images of one size. A merge on evidence (both images have a focal):
-    false when they are different cameras in truth. A merge of images with no focal at all is the fallback
-    "one camera assumed, bundle adjustment decides", counted apart. Missed: one camera in truth, apart."""
+def sharing_table(rows: list[dict], spread: float = 0.02) -> list[dict]:
+    """Camera sharing over pairs of images of one size. What sharing decides is one focal: a merge is
+    false when the two true focal lengths are more than `spread` apart (the option share_max_spread);
+    one camera in truth (the same body, size, crop and focal) kept apart is a missed merge. A merge on
+    evidence joins images with a focal of their own ("ok" or "weak"); the fallback "one camera assumed"
+    for images no pair identifies (a pooled focal, or bundle adjustment decides) is counted apart, and so
+    are merges of one focal through different lenses (true k1 more than 0.02 apart: one k1 for both)."""
     acc = defaultdict(lambda: defaultdict(int))
     for r in rows:
         items = [im for _, im in sorted(r["images"].items())]
@@ -68,21 +71,27 @@ def sharing_table(rows: list[dict]) -> list[dict]:
             for ib in items[i + 1:]:
                 if (ia["width"], ia["height"]) != (ib["width"], ib["height"]):
                     continue
-                same = _camera_key(ia) == _camera_key(ib)
+                far = abs(math.log(ia["true_focal"] / ib["true_focal"])) > spread
                 merged = ia.get("group") is not None and ia.get("group") == ib.get("group")
-                evidence = ia.get("focal") is not None and ib.get("focal") is not None
-                kind = ("merged" if evidence else "assumed") if merged else "apart"
+                evidence = all(str(im.get("status")).split(":")[0] in ("ok", "weak") for im in (ia, ib))
                 for k in (r["spec"]["stratum"], "all"):
-                    acc[k][f"{'same' if same else 'diff'}_{kind}"] += 1
+                    a = acc[k]
+                    a["far"] += far
+                    a["far_merged"] += far and merged and evidence
+                    a["far_assumed"] += far and merged and not evidence
+                    a["lens_merged"] += merged and not far and abs(ia["true_k1"] - ib["true_k1"]) > 0.02
+                    if _camera_key(ia) == _camera_key(ib):
+                        a["same"] += 1
+                        a["same_apart"] += not merged
     out = []
     for stratum in sorted(k for k in acc if k != "all") + ["all"]:
         a = acc[stratum]
-        diff = a["diff_merged"] + a["diff_apart"] + a["diff_assumed"]
-        same = a["same_merged"] + a["same_apart"] + a["same_assumed"]
-        out.append({"stratum": stratum, "different_pairs": diff,
-                    "false_merge_rate": a["diff_merged"] / diff if diff else None,
-                    "assumed_one_camera_rate": a["diff_assumed"] / diff if diff else None,
-                    "same_pairs": same, "missed_merge_rate": a["same_apart"] / same if same else None})
+        out.append({"stratum": stratum, "pairs_focal_apart": a["far"],
+                    "false_merge_rate": a["far_merged"] / a["far"] if a["far"] else None,
+                    "assumed_one_camera_rate": a["far_assumed"] / a["far"] if a["far"] else None,
+                    "merged_other_lens": a["lens_merged"],
+                    "same_camera_pairs": a["same"],
+                    "missed_merge_rate": a["same_apart"] / a["same"] if a["same"] else None})
     return out
 
 
