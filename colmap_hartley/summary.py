@@ -8,7 +8,7 @@ import math
 from collections.abc import Iterable
 from pathlib import Path
 
-from colmap_hartley.calibrate.focal_lengths import FocalStatus
+from colmap_hartley.calibrate.focal_lengths import POOLED_DETAIL, FocalStatus
 from colmap_hartley.calibrate.pair_focals import PairStatus
 from colmap_hartley.report import TRUSTED, CollectionReport, Command, ImageSummary, Report
 from colmap_hartley.statuses import describe, status_code
@@ -32,6 +32,8 @@ _CAUSES = {
     "lens": "{n} with a lens distortion their pairs cannot tell apart from the focal length",
     "few": "{n} sharing too few matches with the other photos",
     "noise": "{n} whose pairs give no stable focal (noisy matches, or a principal point far off-centre)",
+    "assumed": "{n} with no pair that gives a focal alone: one camera assumed for their size, its focal pooled "
+               "over their pairs",
     "centre": "{n} whose focal moves with the principal point (taken within 1 % of the centre; no pair pins it "
               "down before mapping)",
 }
@@ -136,6 +138,8 @@ def _cause(name: str, im: ImageSummary, report: Report) -> str:
     pp = im.principal_point
     if im.focal_status is FocalStatus.WEAK and pp is not None and not pp.source.known:
         return "cropped"
+    if im.focal_status is FocalStatus.WEAK and im.focal_detail == POOLED_DETAIL:
+        return "assumed"
     if im.focal_status is FocalStatus.WEAK and im.focal_sigma and im.focal_sigma_noise is not None:
         # a value the pairs agree on: loose because of the principal point's share, or of the noise's
         return "centre" if im.focal_sigma_noise ** 2 < 0.5 * im.focal_sigma ** 2 else "noise"

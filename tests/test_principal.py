@@ -59,7 +59,8 @@ def test_collection_rule_and_user_modes():
     assert shared["c"].source.known
 
 
-def _calibrate(scene: synthetic.MultiViewScene, mode=PrincipalPointMode.AUTO) -> focal_lengths.Calibration:
+def _calibrate(scene: synthetic.MultiViewScene, mode=PrincipalPointMode.AUTO, misfit: bool = True
+               ) -> focal_lengths.Calibration:
     """The pipeline's view: exact F of every pair, principal points assumed at the image centres."""
     cams = scene.cameras
     pairs = []
@@ -71,7 +72,8 @@ def _calibrate(scene: synthetic.MultiViewScene, mode=PrincipalPointMode.AUTO) ->
                                                    scene.x[b.name][both]))
     images = {c.name: pair_focals.ImageInput(name=c.name, width=c.size[0], height=c.size[1],
                                              pp=(c.size[0] / 2, c.size[1] / 2)) for c in cams}
-    return focal_lengths.focal_lengths_from_pairs(pairs, images, CalibrationOptions(principal_point=mode), seed=0)
+    return focal_lengths.focal_lengths_from_pairs(pairs, images, CalibrationOptions(principal_point=mode,
+                                                                                 pair_misfit=misfit), seed=0)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -86,11 +88,14 @@ def test_cropped_photos_are_never_ok_far_off(seed):
             assert abs(f.focal / truth[n] - 1) < 0.10, (n, f)
         if f.status is FocalStatus.WEAK and not f.principal_point.source.known:
             assert "principal point unknown" in f.detail
-    # With the user's (wrong) word that they are uncropped, the 1 % prior is back and "ok" is up to
-    # 49 % off on these seeds: what the size prior exists for.
+    # With the user's (wrong) word that they are uncropped, the 1 % prior is back: with the bootstraps
+    # alone "ok" is up to 49 % off on these seeds (what the size prior exists for); the pairs' misfit,
+    # which the crops cause, still keeps every "ok" within 10 %.
     if seed in (0, 3):
+        plain = _calibrate(scene, PrincipalPointMode.CENTRE, misfit=False)
+        assert any(f.status is FocalStatus.OK and abs(f.focal / truth[n] - 1) > 0.10 for n, f in plain.images.items())
         centre = _calibrate(scene, PrincipalPointMode.CENTRE)
-        assert any(f.status is FocalStatus.OK and abs(f.focal / truth[n] - 1) > 0.10 for n, f in centre.images.items())
+        assert all(abs(f.focal / truth[n] - 1) < 0.10 for n, f in centre.images.items() if f.status is FocalStatus.OK)
 
 
 @pytest.mark.parametrize("seed", range(3))

@@ -21,7 +21,7 @@ from colmap_hartley.calibrate.pair_focals import ImageInput, PairEstimate, PairI
 from colmap_hartley.calibrate.principal import PrincipalPointPrior, principal_point_priors
 from colmap_hartley.statuses import describe
 
-__all__ = ["Calibration", "FocalStatus", "ImageFocal", "focal_lengths_from_pairs"]
+__all__ = ["POOLED_DETAIL", "Calibration", "FocalStatus", "ImageFocal", "focal_lengths_from_pairs"]
 
 
 class FocalStatus(StrEnum):
@@ -32,6 +32,10 @@ class FocalStatus(StrEnum):
     SHARED = "shared"  # known only through its camera group
     WEAK = "weak"  # a value, but a loose one
     UNIDENTIFIABLE = "unidentifiable"  # no pair can tell: COLMAP's guess, bundle adjustment decides
+
+
+# A size class no pair identifies: one camera assumed, its focal pooled over all of its pairs.
+POOLED_DETAIL = "one camera assumed: a focal pooled over pairs none of which gives one alone"
 
 
 @dataclass
@@ -124,8 +128,10 @@ def _image_focals(cams: _Cameras, merged: dict[frozenset[str], SharedFocal | Non
             if images[n].prior_focal is not None:
                 out[n] = ImageFocal(n, float(images[n].prior_focal), 0.0, FocalStatus.PRIOR, k, g)
             elif g in pooled:
-                out[n] = ImageFocal(n, pooled[g].focal, pooled[g].sigma, FocalStatus.SHARED, k, g,
-                                    detail="one camera assumed")
+                # An assumption, not a claim: on the bench 29 of 40 such focal lengths were 10 % off
+                # (planes, identical photos), however tight their pooled spread (docs/reliability.md).
+                out[n] = ImageFocal(n, pooled[g].focal, pooled[g].sigma, FocalStatus.WEAK, k, g,
+                                    detail=POOLED_DETAIL)
             elif g in fit.focal:
                 # "shared": known only through its camera group
                 status, detail = (FocalStatus.OK if k else FocalStatus.SHARED), ""
