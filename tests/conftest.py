@@ -90,3 +90,11 @@ def make_scene(tmp_path: Path, *, num_images: int = 5, num_points: int = 200, se
             db.update_keypoints(image_id, kp)
     (tmp_path / "images").mkdir()
     return db_path, truth
+
+
+def ctrl_c_default() -> None:
+    """In a child before exec: Ctrl-C as at a terminal. A suite started in the background (`cmd &` in a
+    script) has SIGINT ignored, which children inherit, and Python then installs no handler for it."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
-from conftest import REPO
+from conftest import REPO, ctrl_c_default
 
 from colmap_hartley import files
 from colmap_hartley.colmap import database, matching, models
@@ -613,7 +613,8 @@ def test_ctrl_c_stops_matching_and_the_database_stays_sound(unmatched):
         except KeyboardInterrupt:
             print("interrupted")
             sys.exit(130)
-        """)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+        """)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
+        preexec_fn=ctrl_c_default)
     assert child.stdout.readline().strip() == "progress"
     t0 = time.monotonic()
     child.send_signal(signal.SIGINT)

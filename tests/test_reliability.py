@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
-from conftest import REPO, make_scene
+from conftest import REPO, ctrl_c_default, make_scene
 
 from colmap_hartley import cli, pipeline
 from colmap_hartley.colmap import database
@@ -191,7 +191,7 @@ def test_interrupt_leaves_the_database_sound(demo_scene, tmp_path, sig, stage):
            "--output", str(tmp_path / "out"), "--quiet", "--no_render"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(cmd, env={**env, pipeline.PAUSE_AT_ENV: stage}, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=ctrl_c_default)
     try:
         for line in proc.stderr:
             if line.startswith(f"colmap-hartley: paused at stage {stage}"):
