@@ -223,9 +223,13 @@ def _run_chunk(fn: Callable, chunk: list) -> list:
     """A chunk of tasks on an executor's worker, on one OpenCV and one BLAS thread (as our own children)."""
     import cv2
 
+    threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
-    with one_blas_thread():
-        return [fn(t) for t in chunk]
+    try:
+        with one_blas_thread():
+            return [fn(t) for t in chunk]
+    finally:  # the executor's worker is the user's: its settings are restored
+        cv2.setNumThreads(threads)
 
 
 def _serve() -> None:

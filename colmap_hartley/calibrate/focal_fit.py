@@ -201,10 +201,11 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     dof = max(2 * len(use) - d.size, 1)
     chi2 = float(np.sum(w * d2))
     Hinv = np.linalg.pinv(H)
-    tau2 = _between_pair_variance(d, theta) if misfit else 0.0
     if misfit:
+        tau2 = _between_pair_variance(d, theta)
         cov_theta = _sandwich(d, w, Hinv, tau2)
     else:
+        tau2 = 0.0
         cov_theta = Hinv * max(1.0, chi2 / dof)  # scatter beyond the bootstraps widens it
     sig_noise = np.sqrt(np.maximum(np.diag(cov_theta), 0.0))
     if nuisances:
