@@ -72,8 +72,9 @@ images without estimating a focal (P3P, not P4Pf), prefers them for its initial 
 matches between two of them as calibrated (E, not F); its global mapper filters their observations
 with its strict threshold (twice as strict as for the other cameras). A wrong prior is then only
 corrected if the bundle adjustment refines focal lengths (COLMAP's default; not when you fix them),
-and a later init or calibrate keeps it as yours. "ok" means a sigma of at most 3.56 % (report.json's
-focal_sigma): at most 1 in 200 such focal lengths is 10 % off. Mark them when you trust that.
+and a later init or calibrate keeps it as yours. "ok" means a sigma of at most 2 % (report.json's
+focal_sigma): on the simulation bench, at most 1 in 200 such focal lengths is 10 % off. Mark them when
+you trust that.
 
 Examples:
   colmap-hartley calibrate --database_path project.db --image_path images

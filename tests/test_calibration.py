@@ -322,3 +322,32 @@ def test_pair_misfit_finds_the_excess_and_its_sigma_covers(excess):
         assert 0.6 * excess < np.median(taus) < 1.4 * excess, np.median(taus)
         assert np.mean(np.array(z_plain) <= 2) < 0.85  # the bootstraps alone do not cover it
     assert np.mean(np.array(z) <= 2) >= 0.88, np.mean(np.array(z) <= 2)
+
+
+def test_pair_misfit_does_not_count_the_nuisances_twice():
+    """Principal points 1 % off move each pair's focal lengths through its own Jacobian, so the pairs
+    disagree beyond their bootstraps. Given the nuisance, the misfit finds no excess (the nuisance's
+    sigma already covers it) and the sigma still covers the error; without it, the misfit sees it."""
+    focals = {f"im{i}": 800.0 + 90 * i for i in range(8)}
+    names = sorted(focals)
+    group_of = {n: i for i, n in enumerate(names)}
+    nu_sigma, taus, taus_blind, z = 0.01, [], [], []
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        offset = {n: rng.normal(0, nu_sigma) for n in names}  # one error per image, shared by its pairs
+        est, jac = [], {}
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                J = rng.normal(0, 1.5, (2, 2))
+                la, lb = np.log([focals[a], focals[b]]) + J @ [offset[a], offset[b]] + rng.normal(0, 0.005, 2)
+                est.append(_estimate(a, b, float(np.exp(la)), float(np.exp(lb)), sigma=0.005, rho=0.0))
+                jac[(a, b)] = (J, [group_of[a], group_of[b]])
+        nuisance = focal_fit.Nuisance(jac, np.eye(len(names)) * nu_sigma ** 2, {g: g for g in group_of.values()})
+        fit = focal_fit.fit_focals(est, group_of, {}, nuisances=[nuisance], misfit=True)
+        taus.append(fit.tau)
+        taus_blind.append(focal_fit.fit_focals(est, group_of, {}, misfit=True).tau)
+        z += [abs(np.log(fit.focal[g] / focals[n])) / fit.sigma[g] for n, g in group_of.items()]
+    assert np.isfinite(taus).all() and np.isfinite(z).all()
+    assert np.median(taus) < 0.004, np.median(taus)
+    assert np.median(taus_blind) > 0.008, np.median(taus_blind)
+    assert np.mean(np.array(z) <= 2) >= 0.9, np.mean(np.array(z) <= 2)

@@ -6,8 +6,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import StrEnum
 
-from scipy.special import ndtri  # the normal quantile (scipy.stats: 0.3 s to import)
-
 from colmap_hartley.calibrate.principal import PrincipalPointMode
 from colmap_hartley.validation import OptionError, check_fields
 
@@ -62,22 +60,25 @@ class CalibrationOptions:
     min_pair_sigma: float = 0.003
     # Focal lengths outside [min, max] x the larger image side are implausible for any camera.
     focal_bounds: tuple[float, float] = (0.1, 20.0)
-    # "ok" promises: at most this share of the "ok" focal lengths (a Gaussian error of the reported sigma) ...
-    claim_error_rate: float = 0.005
-    # ... are off by more than this (relative): hence "ok" when sigma <= claim_max_error / z(1 - rate / 2).
+    # "ok" promises: at most 1 in 200 of the "ok" focal lengths are off by more than this (relative) ...
     claim_max_error: float = 0.10
+    # ... where 1 in 200 errors exceed this many sigmas: the 99.5 % quantile of |error| / sigma on the
+    # simulation bench (docs/reliability.md; 4.9 and 6.0 on its two halves, a Gaussian's would be 2.81).
+    # Hence "ok" when sigma <= claim_max_error / claim_tail_z.
+    claim_tail_z: float = 5.0
 
     @property
     def max_claim_sigma(self) -> float:
-        """The largest sigma an "ok" focal may have (3.56 % at the defaults)."""
-        return self.claim_max_error / float(ndtri(1.0 - self.claim_error_rate / 2.0))
+        """The largest sigma an "ok" focal may have (2 % at the defaults)."""
+        return self.claim_max_error / self.claim_tail_z
 
     def __post_init__(self):
         check_fields(self, non_negative=("bootstrap_samples", "principal_point_sigma", "min_conditioning",
                                          "min_inliers", "min_pair_sigma"),
-                     positive=("max_pair_sigma", "share_max_spread", "max_shared_sigma", "claim_max_error"),
+                     positive=("max_pair_sigma", "share_max_spread", "max_shared_sigma", "claim_max_error",
+                               "claim_tail_z"),
                      fractions=("min_ok_fraction", "share_confidence", "pair_sigma_shrink", "crop_min_keep",
-                                "max_homography_ratio", "min_shared_agreement", "claim_error_rate"))
+                                "max_homography_ratio", "min_shared_agreement"))
         lo, hi = self.focal_bounds
         if not 0 < lo < hi:
             raise OptionError(f"focal_bounds: expected 0 < min < max, got {list(self.focal_bounds)}")

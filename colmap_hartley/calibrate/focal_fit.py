@@ -113,21 +113,34 @@ def _irls(d: _Design, iterations: int, cauchy: float) -> tuple[np.ndarray, np.nd
     return theta, w, d2
 
 
-def _between_pair_variance(d: _Design, theta: np.ndarray, steps: int = 30) -> float:
-    """tau^2, the variance every pair's log f has beyond its bootstrap (errors the resampling of one pair's
-    inliers cannot see: lens, principal point, the scene's bias), from the pairs' disagreement with the fit:
-    the tau^2 at which the median pair's Mahalanobis distance under S_p + tau^2 I is what two degrees of
-    freedom give (a robust Paule-Mandel estimate: the wrong pairs do not set it), by bisection in log
-    tau^2; 0 when the pairs agree within their bootstraps."""
-    r = d.predicted(theta) - d.meas
-    cov = np.linalg.inv(d.info)
-    expected = 2 * np.log(2) * max(2 * len(d.use) - d.size, 1) / (2 * len(d.use))  # chi2(2)'s median
+def _nuisance_pair_cov(d: _Design, nuisances: list[Nuisance]) -> np.ndarray:
+    """[P, 2, 2]: what the nuisances' priors alone add to each pair's covariance, J_p C J_p^T (their
+    spread between pairs, which the misfit must not count a second time)."""
+    out = np.zeros((len(d.use), 2, 2))
+    for nu in nuisances:
+        for k, e in enumerate(d.use):
+            J, keys = nu.jacobians.get((e.name1, e.name2), (None, ()))
+            if J is None or not np.all(np.isfinite(J)):
+                continue
+            idx = [nu.index[key] for key in keys]
+            out[k] += J @ nu.cov[np.ix_(idx, idx)] @ J.T
+    return out
+
+
+def _between_pair_variance(r: np.ndarray, cov: np.ndarray, unknowns: float, steps: int = 30) -> float:
+    """tau^2, the variance every pair's log f has beyond its covariance `cov` [P, 2, 2] (errors that
+    neither the resampling of one pair's inliers nor the nuisances' priors see: the scene's bias, a lens
+    unlike its prior), from the pairs' residuals r [P, 2] of a fit of `unknowns` parameters: the tau^2
+    at which the median pair's Mahalanobis distance under cov_p + tau^2 I is what two degrees of freedom
+    give (a robust Paule-Mandel estimate: the wrong pairs do not set it), by bisection in log tau^2; 0
+    when the pairs agree within their covariances."""
+    expected = 2 * np.log(2) * max(2 * len(r) - unknowns, 1) / (2 * len(r))  # chi2(2)'s median
 
     def excess(tau2: float) -> float:
         d2 = np.einsum("pi,pij,pj->p", r, np.linalg.inv(cov + tau2 * np.eye(2)), r)
         return float(np.median(d2)) - expected
 
-    if len(d.use) < 2 or excess(0.0) <= 0:
+    if len(r) < 2 or excess(0.0) <= 0:
         return 0.0
     lo, hi = np.log(1e-10), np.log(1.0)  # tau from 0.001 % to 100 % of the focal
     if excess(1.0) > 0:
@@ -184,8 +197,8 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     log f known) enter as constants. Groups reached by no usable pair are left out of the result.
 
     The weights come from the bootstrap (match noise) only. With `misfit`, the sigma also counts a
-    variance common to all pairs that their disagreement beyond the bootstraps calls for
-    (`_between_pair_variance`, through the sandwich `_sandwich`). Each nuisance (principal points,
+    variance common to all pairs that their disagreement beyond the bootstraps and the nuisances'
+    own spread calls for (`_between_pair_variance`, through the sandwich `_sandwich`). Each nuisance (principal points,
     distortion) is propagated through the same linear solution and added to the reported sigma:
     an error of one image's principal point moves all of its pairs together, which the fit must
     not count as independent evidence.
@@ -202,7 +215,8 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     chi2 = float(np.sum(w * d2))
     Hinv = np.linalg.pinv(H)
     if misfit:
-        tau2 = _between_pair_variance(d, theta)
+        tau2 = _between_pair_variance(d.predicted(theta) - d.meas,
+                                      np.linalg.inv(d.info) + _nuisance_pair_cov(d, list(nuisances)), d.size)
         cov_theta = _sandwich(d, w, Hinv, tau2)
     else:
         tau2 = 0.0
