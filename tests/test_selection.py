@@ -135,6 +135,19 @@ def test_nested_test_numbers():
         nested_test(large, small, alpha=OPTIONS.alpha)
 
 
+@pytest.mark.parametrize("rss, observations, structure", [(0.0, 40, 60), (5.0, 20, 60), (0.0, 0, 0)])
+def test_nested_test_without_residual_freedom_prefers_nothing(rss, observations, structure):
+    """A model as small as its parameters (identical photos, a few points: seen on the bench as a
+    ZeroDivisionError and a math domain error) gives no evidence for the larger model, and no NaN."""
+    small = Fit("a", None, rss=rss + 3.0, num_observations=observations, num_intrinsics=1,
+                num_structure=structure, seconds=0, usable=True)
+    large = Fit("b", None, rss=rss, num_observations=observations, num_intrinsics=3, num_structure=structure,
+                seconds=0, usable=True)
+    t = nested_test(small, large, alpha=OPTIONS.alpha)
+    assert not t.significant and not t.prefers_large and t.p_value == 1.0
+    assert all(math.isfinite(v) for v in (t.F, t.chi2, t.rms_small_px, t.rms_large_px))
+
+
 def test_one_camera_stays_shared():
     focals = [1200.0] * 7
     rec = synthetic(focals, noise=0.3)

@@ -51,12 +51,17 @@ def nested_test(small: Fit, large: Fit, *, alpha: float) -> NestedTest:
         raise ValueError("the larger model must have more intrinsic parameters")
     n = large.num_observations
     dof = large.dof
-    s2 = large.rss / dof
     drss = small.rss - large.rss
+    rms = [math.sqrt(f.rss / (2 * max(f.num_observations, 1))) for f in (small, large)]
+    if dof <= 0 or not large.rss > 0:
+        # More parameters than observations, or an exact fit (a tiny model of identical photos): no
+        # residual variance to test against, so no evidence for the larger model.
+        return NestedTest(q, n, dof, 0.0, small.rss, large.rss, drss, *rms, 0.0, 1.0, 0.0, 0.0, -math.inf,
+                          False, False)
+    s2 = large.rss / dof
     F = (drss / q) / s2
     p = float(fdtrc(q, dof, F)) if F > 0 else 1.0
     chi2 = drss / s2
     delta_bic = chi2 - q * math.log(2 * n)
-    return NestedTest(q, n, dof, math.sqrt(s2), small.rss, large.rss, drss,
-                      math.sqrt(small.rss / (2 * small.num_observations)), math.sqrt(large.rss / (2 * n)),
-                      F, p, chi2, chi2 / q, delta_bic, bool(p < alpha), bool(delta_bic > 0))
+    return NestedTest(q, n, dof, math.sqrt(s2), small.rss, large.rss, drss, *rms, F, p, chi2, chi2 / q,
+                      delta_bic, bool(p < alpha), bool(delta_bic > 0))
