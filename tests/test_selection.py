@@ -7,6 +7,7 @@ import numpy as np
 import pycolmap
 import pytest
 
+from colmap_hartley.selection import refine as refine_module
 from colmap_hartley.selection.camera_sharing import select_cameras
 from colmap_hartley.selection.cameras import reassign_cameras, split_cameras
 from colmap_hartley.selection.decisions import Choice, DecisionKind
@@ -14,7 +15,7 @@ from colmap_hartley.selection.mapper import MapperRun, ModelSize
 from colmap_hartley.selection.observations import TrimStats, observations, residuals, trim_outliers
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.principal_points import select_principal_points
-from colmap_hartley.selection.refine import Fit, refine
+from colmap_hartley.selection.refine import Fit, intrinsic_covariance, refine
 from colmap_hartley.selection.stage import Selection, SelectionStage, Staged
 from colmap_hartley.selection.statistics import nested_test
 
@@ -369,3 +370,18 @@ def test_a_focal_held_at_the_centre_has_the_conditional_sigma_plus_the_prior_it_
         err = est[:, 0] + (-(est[:, 1:] + true_pp)) @ g
         expected = _held_focal_variance(C, [0], [1, 2], prior * 1e-2)
         assert np.var(err) == pytest.approx(expected, rel=0.05), (c_pp, prior)
+
+
+def test_a_covariance_colmap_refuses_leaves_no_sigma_and_no_crash(monkeypatch, caplog):
+    """COLMAP's covariance raised on a rendered bench model (a frame without a pose) and init crashed;
+    now the model has no sigma and a warning says why."""
+    rec = synthetic([1200.0] * 4, noise=0.3)
+
+    def refuse(*args):
+        raise ValueError("[frame.h:188] Check failed: rig_from_world_ Frame does not have a valid pose.")
+
+    assert intrinsic_covariance(rec, options=OPTIONS, num_threads=1)  # the covariance where COLMAP gives one
+    monkeypatch.setattr(refine_module.pycolmap, "estimate_ba_covariance", refuse)
+    with caplog.at_level("WARNING"):
+        assert intrinsic_covariance(rec, options=OPTIONS, num_threads=1) == {}
+    assert "no focal_final_sigma" in caplog.text

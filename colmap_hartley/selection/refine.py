@@ -4,6 +4,7 @@ standard errors of its intrinsics from COLMAP's BA covariance."""
 from __future__ import annotations
 
 import copy
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -16,6 +17,8 @@ from colmap_hartley.selection.observations import Observations, residuals
 from colmap_hartley.selection.options import SelectionOptions
 
 __all__ = ["Fit", "intrinsic_covariance", "refine"]
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -71,7 +74,10 @@ def _bundle_adjust(rec: pycolmap.Reconstruction, *, refine_pp: bool, constant_ca
     if covariance and summary.is_solution_usable():
         copt = pycolmap.BACovarianceOptions()
         copt.params = pycolmap.BACovarianceOptionsParams.ALL
-        cov = pycolmap.estimate_ba_covariance(copt, rec, adjuster)
+        try:
+            cov = pycolmap.estimate_ba_covariance(copt, rec, adjuster)
+        except ValueError as exc:  # COLMAP's checks, e.g. a frame left without a pose (seen on the bench)
+            logger.warning("COLMAP could not compute the model's covariance (%s): no focal_final_sigma", exc)
     return summary, cov
 
 
