@@ -9,6 +9,7 @@ What was tried and dropped is in docs/measurements.md ("Calibration").
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -113,16 +114,21 @@ def _irls(d: _Design, iterations: int, cauchy: float) -> tuple[np.ndarray, np.nd
     return theta, w, d2
 
 
-def _nuisance_pair_cov(d: _Design, nuisances: list[Nuisance]) -> np.ndarray:
+def _pair_jacobians(d: _Design, nu: Nuisance):
+    """(row of the pair in `d.use`, J [2, k], rows of its parameters in `nu.cov`) for every usable pair
+    with a finite Jacobian."""
+    for k, e in enumerate(d.use):
+        J, keys = nu.jacobians.get((e.name1, e.name2), (None, ()))
+        if J is not None and np.all(np.isfinite(J)):
+            yield k, J, [nu.index[key] for key in keys]
+
+
+def _nuisance_pair_cov(d: _Design, nuisances: Sequence[Nuisance]) -> np.ndarray:
     """[P, 2, 2]: what the nuisances' priors alone add to each pair's covariance, J_p C J_p^T (their
     spread between pairs, which the misfit must not count a second time)."""
     out = np.zeros((len(d.use), 2, 2))
     for nu in nuisances:
-        for k, e in enumerate(d.use):
-            J, keys = nu.jacobians.get((e.name1, e.name2), (None, ()))
-            if J is None or not np.all(np.isfinite(J)):
-                continue
-            idx = [nu.index[key] for key in keys]
+        for k, J, idx in _pair_jacobians(d, nu):
             out[k] += J @ nu.cov[np.ix_(idx, idx)] @ J.T
     return out
 
@@ -175,13 +181,10 @@ def _with_nuisances(cov: np.ndarray, d: _Design, Hinv: np.ndarray, w: np.ndarray
     gain = w[:, None, None] * np.einsum("pai,pik->pak", cols, d.info)
     for nu in nuisances:
         D = np.zeros((d.size, len(nu.index)))
-        for k, e in enumerate(d.use):
-            J, keys = nu.jacobians.get((e.name1, e.name2), (None, ()))
-            if J is None or not np.all(np.isfinite(J)):
-                continue
+        for k, J, idx in _pair_jacobians(d, nu):
             contrib = gain[k] @ J  # [G, columns]
-            for col, key in enumerate(keys):
-                D[:, nu.index[key]] += contrib[:, col]
+            for col, row in enumerate(idx):
+                D[:, row] += contrib[:, col]
         cov = cov + D @ nu.cov @ D.T
     return cov
 
@@ -198,8 +201,8 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
 
     The weights come from the bootstrap (match noise) only. With `misfit`, the sigma also counts a
     variance common to all pairs that their disagreement beyond the bootstraps and the nuisances'
-    own spread calls for (`_between_pair_variance`, through the sandwich `_sandwich`). Each nuisance (principal points,
-    distortion) is propagated through the same linear solution and added to the reported sigma:
+    own spread calls for (`_between_pair_variance`, through the sandwich `_sandwich`). Each nuisance
+    (principal points, distortion) is propagated through the same linear solution and added to the reported sigma:
     an error of one image's principal point moves all of its pairs together, which the fit must
     not count as independent evidence.
     """
@@ -216,7 +219,7 @@ def fit_focals(estimates: list[PairEstimate], group_of: dict[str, int], fixed: d
     Hinv = np.linalg.pinv(H)
     if misfit:
         tau2 = _between_pair_variance(d.predicted(theta) - d.meas,
-                                      np.linalg.inv(d.info) + _nuisance_pair_cov(d, list(nuisances)), d.size)
+                                      np.linalg.inv(d.info) + _nuisance_pair_cov(d, nuisances), d.size)
         cov_theta = _sandwich(d, w, Hinv, tau2)
     else:
         tau2 = 0.0
