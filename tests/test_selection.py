@@ -197,6 +197,32 @@ def test_principal_point_freed_only_when_off_centre():
     assert np.all(np.abs(focal_errors(out, focals)) < 0.01)
 
 
+@pytest.mark.parametrize("shift", [(150.0, -100.0), (0.0, 0.0)])
+def test_a_camera_held_at_a_wrong_centre_is_freed_when_the_data_reject_it(shift):
+    """The per-camera rules leave camera 1 at the centre (as when its std misses a bound); the test of
+    that subset against every principal point free frees it when it is off the centre, not otherwise."""
+    from colmap_hartley.selection.principal_points import _all_free, _fit_chosen
+
+    focals = [1150.0] * 6
+    rng = np.random.default_rng(5)
+    pps = [(W / 2 + rng.uniform(-120, 120), H / 2 + rng.uniform(-90, 90)) for _ in focals]
+    pps[0] = (W / 2 + shift[0], H / 2 + shift[1])
+    rec = synthetic(focals, pps=pps, shared=False, noise=0.3)
+    obs = observations(rec)
+    fixed = refine(rec, "fixed", obs=obs, options=OPTIONS, num_threads=1)
+    free, test_all, _ = _all_free(fixed, obs=obs, options=OPTIONS, num_threads=1)
+    cams = set(fixed.rec.cameras)
+    out, _final, freed, against_all = _fit_chosen(fixed, free, test_all, cams - {1}, cams, obs=obs,
+                                                  options=OPTIONS, num_threads=1)
+    assert against_all is not None
+    if shift != (0.0, 0.0):
+        assert freed == cams and against_all.prefers_large, against_all.summary()
+        assert np.all(np.abs(focal_errors(out.rec, focals)) < 0.01)
+    else:
+        assert freed == cams - {1} and not against_all.prefers_large, against_all.summary()
+        assert np.all(np.abs(focal_errors(out.rec, focals)) < 0.01)
+
+
 def test_few_observations_are_freed_with_the_others():
     """A camera with too few observations to ask for a free principal point, but one the data
     determine, is freed once the others are: held at the centre 100+ px from its own, it would pull
@@ -306,16 +332,16 @@ def test_principal_point_record_keeps_the_report_keys():
     assert d.what is DecisionKind.PRINCIPAL_POINTS
     out = d.to_json()
     assert list(out) == DECISION_KEYS and out["what"] == "principal_points" and out["subject"] == [1, 2, 3, 4]
-    assert list(out["stats"]) == ["all_free_test", "final_test", "per_camera", "seconds_refine"]
+    assert list(out["stats"]) == ["all_free_test", "final_test", "subset_test", "per_camera", "seconds_refine"]
     assert out["stats"]["all_free_test"] is None or list(out["stats"]["all_free_test"]) == NESTED_KEYS
     cam = out["stats"]["per_camera"][0]
     assert list(cam) == ["camera_id", "images", "observations", "pp_free", "focal_sigma_rel", "shift_px",
                          "shift_over_side", "sigma_px", "z", "determined", "material", "free", "blockers", "small",
-                         "why"]
+                         "why", "focal_centre", "focal_free"]
     assert cam["camera_id"] == 1 and cam["free"] is False and isinstance(cam["pp_free"], list)
     # too few views: no refinement, and no refinement time in the record
     _fit, d2 = _pp_decision(synthetic([1150.0, 1150.0], shared=False))
-    assert d2.to_json()["stats"] == {"all_free_test": None, "final_test": None, "per_camera": []}
+    assert d2.to_json()["stats"] == {"all_free_test": None, "final_test": None, "subset_test": None, "per_camera": []}
 
 
 def test_camera_record_keeps_the_report_keys():

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass
 
@@ -40,6 +41,8 @@ class CameraVerdict:
     blockers: list[str]  # what keeps it at the centre in any case
     small: list[str]  # why it alone would not ask for a free principal point
     why: str
+    focal_centre: float = float("nan")  # px, with every principal point at the centre
+    focal_free: float = float("nan")  # px, with every principal point free (the all-free fit)
 
 
 @dataclass
@@ -50,10 +53,11 @@ class PrincipalPointStats:
     final_test: NestedTest | None  # the freed ones against none
     per_camera: list[CameraVerdict]
     seconds_refine: float | None = None  # None: no refinement (too few views)
+    subset_test: NestedTest | None = None  # the determined ones free against all free (None: not asked)
 
     def to_json(self) -> dict:
         out = {"all_free_test": jsonable(self.all_free_test), "final_test": jsonable(self.final_test),
-               "per_camera": jsonable(self.per_camera)}
+               "subset_test": jsonable(self.subset_test), "per_camera": jsonable(self.per_camera)}
         if self.seconds_refine is not None:
             out["seconds_refine"] = jsonable(self.seconds_refine)
         return out
@@ -123,17 +127,22 @@ def _small(e: _Evidence, options: SelectionOptions) -> list[str]:
 
 
 def _verdict(e: _Evidence, blockers: list[str], small: list[str], *, any_material: bool,
-             free: bool) -> CameraVerdict:
-    """`any_material`: some camera asks for the freeing; `free`: this one is freed in the end."""
+             free: bool, focals: tuple[float, float]) -> CameraVerdict:
+    """`any_material`: some camera asks for the freeing; `free`: this one is freed in the end;
+    `focals`: its focal length with every principal point at the centre and with every one free."""
     determined = not blockers
     material = determined and not small
-    if any_material and determined:
+    if free and not determined:
+        why = ("freed although " + "; ".join(blockers) + ": the data reject holding it at the centre "
+               "(every principal point free against the determined ones free)")
+    elif any_material and determined:
         why = ("determined, significant and off the centre" if material else
                "determined (" + "; ".join(small) + "); freed with the others, which it would bias")
     else:
         why = "; ".join(blockers + ([] if any_material else small)) or "kept"
     return CameraVerdict(e.camera_id, e.images, e.observations, e.pp.tolist(), e.focal_sigma, e.shift_px,
-                         e.shift_px / e.side, e.sigma.tolist(), e.z, determined, material, free, blockers, small, why)
+                         e.shift_px / e.side, e.sigma.tolist(), e.z, determined, material, free, blockers, small, why,
+                         *focals)
 
 
 def _counts(rec: pycolmap.Reconstruction, obs: Observations) -> tuple[dict[int, int], dict[int, int]]:
@@ -163,21 +172,33 @@ def _all_free(fixed: Fit, *, obs: Observations, options: SelectionOptions, num_t
     return free, test, test.sigma_px if test else fixed.sigma
 
 
-def _fit_chosen(fixed: Fit, free: Fit, test_all: NestedTest | None, chosen: set[int], *, obs: Observations,
-                options: SelectionOptions, num_threads: int) -> tuple[Fit, NestedTest | None, set[int]]:
-    """The model with the principal points of `chosen` free, its test against `fixed`, and the cameras
-    freed: none unless that model passes the F-test and BIC."""
+def _fit_chosen(fixed: Fit, free: Fit, test_all: NestedTest | None, chosen: set[int], inside: set[int], *,
+                obs: Observations, options: SelectionOptions, num_threads: int
+                ) -> tuple[Fit, NestedTest | None, set[int], NestedTest | None]:
+    """The model with the principal points of `chosen` free, its test against `fixed`, the cameras
+    freed (none unless that model passes the F-test and BIC), and the test of that subset against
+    every principal point free. When the data reject the subset for the all-free model (F-test and
+    BIC at the same level), every camera whose free estimate stays inside the image (`inside`, all of
+    them) is freed: a principal point held at a wrong centre biases every camera of the model
+    (seen on the bench: one cropped photo held at its centre took seven focal lengths 15-25 % off)."""
     if not chosen:
-        return fixed, None, set()
+        return fixed, None, set(), None
+    against_all = None
     if chosen == set(fixed.rec.cameras):
         out, final_test = free, test_all
     else:
         out = refine(fixed.rec, "pp free (subset)", obs=obs, refine_pp=chosen, options=options,
                      num_threads=num_threads)
-        final_test = nested_test(fixed, out, alpha=options.alpha)
+        if free.usable and out.usable and inside == set(fixed.rec.cameras):
+            against_all = nested_test(out, free, alpha=options.alpha)
+            if against_all.prefers_large:
+                out, final_test = free, test_all
+                chosen = set(fixed.rec.cameras)
+        if chosen != set(fixed.rec.cameras):
+            final_test = nested_test(fixed, out, alpha=options.alpha)
     if not (final_test.prefers_large and out.usable):
-        return fixed, final_test, set()
-    return out, final_test, chosen
+        return fixed, final_test, set(), against_all
+    return out, final_test, chosen, against_all
 
 
 def _decision_why(per_cam: list[CameraVerdict], test_all: NestedTest | None, model_ok: bool,
@@ -189,7 +210,9 @@ def _decision_why(per_cam: list[CameraVerdict], test_all: NestedTest | None, mod
     material = [c for c in per_cam if c.material]
     if material:
         why = (f"{len(material)} of {len(per_cam)} cameras determine a principal point materially off the centre; "
-               f"{len(freed)} freed (every determined one)")
+               f"{len(freed)} freed (" + ("every one: the data reject holding the others at the centre"
+                                          if len(freed) > sum(c.determined for c in per_cam) else
+                                          "every determined one") + ")")
     else:
         why = ("the model improves with free principal points, but no camera's principal point is both "
                f"determined and more than {options.pp_min_shift:.0%} of the larger side off the centre: all stay "
@@ -216,7 +239,9 @@ def select_principal_points(fixed: Fit, options: SelectionOptions, *, num_thread
     3. If any camera is material, every determined camera is freed, however few its observations
        (principal points are coupled through the structure: one held at a wrong centre biases the
        others), the others stay at the centre; the model with those free is refitted and must again
-       pass F and BIC."""
+       pass F and BIC. If the all-free model beats that one (F-test and BIC), every camera is freed
+       (when every free estimate lies inside the image): the data, not the per-camera rules, then
+       say the rest are off the centre too."""
     t0 = time.perf_counter()
     rec = fixed.rec
     cameras = sorted(rec.cameras)
@@ -234,11 +259,14 @@ def select_principal_points(fixed: Fit, options: SelectionOptions, *, num_thread
     small = [_small(e, options) for e in evidence]
     any_material = any(not b and not s for b, s in zip(blockers, small))
     chosen = {e.camera_id for e, b in zip(evidence, blockers) if any_material and not b}
-    out, final_test, freed = _fit_chosen(fixed, free, test_all, chosen, obs=obs, options=options,
-                                         num_threads=num_threads)
-    per_cam = [_verdict(e, b, s, any_material=any_material, free=e.camera_id in freed)
+    inside = {e.camera_id for e in evidence if e.border >= options.pp_min_border}
+    out, final_test, freed, against_all = _fit_chosen(fixed, free, test_all, chosen, inside, obs=obs,
+                                                      options=options, num_threads=num_threads)
+    focals = {c: (mean_focal(fixed.rec.cameras[c]), mean_focal(free.rec.cameras[c]) if free.usable else math.nan)
+              for c in cameras}
+    per_cam = [_verdict(e, b, s, any_material=any_material, free=e.camera_id in freed, focals=focals[e.camera_id])
                for e, b, s in zip(evidence, blockers, small)]
-    st = PrincipalPointStats(test_all, final_test, per_cam, fixed.seconds + free.seconds)
+    st = PrincipalPointStats(test_all, final_test, per_cam, fixed.seconds + free.seconds, against_all)
     return out, Decision(DecisionKind.PRINCIPAL_POINTS, cameras, Choice.PP_FREE if freed else Choice.PP_CENTRE,
                          _decision_why(per_cam, test_all, model_ok, options), st, time.perf_counter() - t0,
                          sorted(freed))

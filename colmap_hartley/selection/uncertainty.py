@@ -33,6 +33,8 @@ class CameraSigma:
     focal: float  # relative (std of log f)
     principal_point: tuple[float, float] | None  # pixels, where the model frees the principal point
     noise_px: float  # the reprojection noise sigma the covariance was scaled by
+    focal_marginal: float = float("nan")  # relative, the principal point an unknown of the covariance
+    focal_conditional: float = float("nan")  # relative, given the principal point where the model has it
 
 
 def _noise_sigma(rec: pycolmap.Reconstruction, num_intrinsics: int) -> float:
@@ -79,6 +81,7 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
         f_rows = [idx.index(i) for i in cam.focal_length_idxs()]
         focal = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
         f_var = max(float(np.mean([c[r, r] for r in f_rows])), 0.0)
+        marginal, conditional = f_var, float("nan")
         pp = None
         if pp_nuisance:
             rows = [idx.index(i) for i in cam.principal_point_idxs()]
@@ -88,6 +91,8 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
                 # held at the centre: the model's focal is the one that fits that point, not the best one
                 prior_var = (pp_prior * max(cam.width, cam.height) / noise) ** 2
                 f_var = _held_focal_variance(c, f_rows, rows, prior_var)
-        f_sigma = noise * math.sqrt(f_var) / focal
-        out[int(cid)] = CameraSigma(int(cid), f_sigma, pp, noise)
+                conditional = _held_focal_variance(c, f_rows, rows, 0.0)
+        rel = noise / focal
+        out[int(cid)] = CameraSigma(int(cid), rel * math.sqrt(f_var), pp, noise, rel * math.sqrt(marginal),
+                                    rel * math.sqrt(conditional))
     return out

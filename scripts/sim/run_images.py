@@ -59,6 +59,20 @@ def _fin(v):
     return None if v is None or not (isinstance(v, (int, float)) and math.isfinite(v)) else float(v)
 
 
+def _final_parts(summary) -> dict:
+    """What the sigma after mapping is made of, and the principal-point decision's two fits' focal lengths."""
+    out = {}
+    fs = getattr(summary, "final_sigma", None)
+    if fs is not None:
+        out.update(final_sigma_marginal=_fin(fs.focal_marginal), final_sigma_conditional=_fin(fs.focal_conditional),
+                   final_noise_px=_fin(fs.noise_px))
+    v = getattr(summary, "pp_decision", None)
+    if v is not None:
+        out.update(focal_pp_centre=_fin(v.focal_centre), focal_pp_free=_fin(v.focal_free), pp_determined=v.determined,
+                   pp_material=v.material, pp_free_sigma_px=[_fin(x) for x in v.sigma_px], pp_free_estimate=v.pp_free)
+    return out
+
+
 def score_collection(seed: int, stratum: str | None = None, spec: Spec | None = None) -> dict:
     """One bench row: the spec, per image the truth and what `init` claimed before and after mapping."""
     from colmap_hartley.colmap.mapping import set_colmap_verbosity
@@ -72,11 +86,11 @@ def score_collection(seed: int, stratum: str | None = None, spec: Spec | None = 
         t1 = time.perf_counter()
         options = load_options(None, {"export": {"render": False}})
         try:
-            report = pipeline.init(root / "database.db", image_path=root / "images", output=root / "out",
-                                   options=options, progress=False).to_json()
-            error = None
+            result = pipeline.init(root / "database.db", image_path=root / "images", output=root / "out",
+                                   options=options, progress=False)
+            report, error = result.to_json(), None
         except Exception as exc:  # a refusal or a crash is a finding of the bench, kept with its row
-            report, error = {"images": {}}, f"{type(exc).__name__}: {exc}"
+            result, report, error = None, {"images": {}}, f"{type(exc).__name__}: {exc}"
         images = {}
         for name, t in truth.items():
             im = report.get("images", {}).get(name) or {}
@@ -87,6 +101,7 @@ def score_collection(seed: int, stratum: str | None = None, spec: Spec | None = 
             row["status"] = im.get("focal_status_code", im.get("focal_status"))
             row["focal"] = _fin(row.pop("focal_init"))
             row["sigma"] = _fin(row.pop("focal_sigma"))
+            row.update(_final_parts(getattr(result, "images", {}).get(name)))
             images[name] = row
         return {"seed": seed, "level": "images", "spec": dataclasses.asdict(spec), "images": images, "error": error,
                 "registered": report.get("registered_images"), "seconds": {"render": round(t1 - t0, 2),
