@@ -95,6 +95,8 @@ class ImageSummary:
                "focal_sigma": _fin(self.focal_sigma, 5), "focal_sigma_noise": _fin(self.focal_sigma_noise, 5),
                "focal_pairs": self.focal_pairs, "focal_final": _fin(self.focal_final, 3),
                "focal_final_sigma": None if self.final_sigma is None else _fin(self.final_sigma.focal, 5),
+               "focal_final_status": None if self.final_sigma is None else ("ok" if self.final_sigma.trusted
+                                                                           else "weak"),
                "pp_final_sigma": None if self.final_sigma is None or self.final_sigma.principal_point is None
                else [round(v, 3) for v in self.final_sigma.principal_point],
                "registered": self.registered}
@@ -203,6 +205,11 @@ class Report:
         """Images whose focal length before mapping may be taken as it is (`TRUSTED`)."""
         return sum(im.focal_status in TRUSTED for im in self.images.values())
 
+    @property
+    def trusted_final_focals(self) -> int:
+        """Registered images whose focal length after mapping is "ok" (sigma within the same bound)."""
+        return sum(im.final_sigma is not None and im.final_sigma.trusted for im in self.images.values())
+
     def outputs(self) -> dict:
         """Where every output of the run is (None: not written)."""
         out, exp = Path(self.output), self.export or {}
@@ -218,6 +225,7 @@ class Report:
                 "registered": self.registered_images if made else None, "points": self.points3D if made else None,
                 "mean_reprojection_error": _fin(self.mean_reprojection_error, 4) if made else None,
                 "trusted_focal": self.trusted_focals,
+                "trusted_focal_final": self.trusted_final_focals if made else None,
                 "focal_status": _counts(status_code(im.focal_status) for im in self.images.values()),
                 "pair_status": _counts(status_code(p.status) for p in self.pairs),
                 "skipped": self.skipped, "left_out": {} if self.split is None else self.split.left_out,
@@ -341,6 +349,10 @@ class CollectionReport:
     def trusted_focals(self) -> int:
         return sum(r.trusted_focals for r in self.scenes if r is not None)
 
+    @property
+    def trusted_final_focals(self) -> int:
+        return sum(r.trusted_final_focals for r in self.scenes if r is not None)
+
     def summary(self) -> dict:
         made = [r for r in self.scenes if r is not None and r.made_model]
         return {**_versions(self.command, self.options_file),
@@ -349,6 +361,7 @@ class CollectionReport:
                 "registered": sum(r.registered_images for r in made) if made else None,
                 "points": sum(r.points3D for r in made) if made else None,
                 "trusted_focal": self.trusted_focals,
+                "trusted_focal_final": self.trusted_final_focals if made else None,
                 "focal_status": _counts(status_code(im.focal_status) for im in self.images.values()),
                 "skipped": self.skipped, "left_out": self.split.left_out,
                 "outputs": {"folder": self.output, "database": self.database, "backup": self.backup,

@@ -3,6 +3,7 @@ bar, its log lines and the checks that turn a stage's empty result into a clear 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -237,8 +238,11 @@ def final_sigmas(result: mapping.MappingResult, chosen: model_selection.Selectio
     if best is None or best.num_reg_images() < 2:
         return {}
     freed = set(chosen.freed) if chosen is not None else set()
-    return model_sigmas(best, options.selection, num_threads=options.num_threads, free_principal_points=freed,
-                        pp_prior=options.calibration.principal_point_sigma)
+    sigmas = model_sigmas(best, options.selection, num_threads=options.num_threads, free_principal_points=freed,
+                          pp_prior=options.calibration.principal_point_sigma,
+                          model_spread=chosen.focal_spread() if chosen is not None else None)
+    bound = options.calibration.max_claim_sigma  # the same promise as "ok" before mapping
+    return {c: dataclasses.replace(s, trusted=s.focal <= bound) for c, s in sigmas.items()}
 
 
 def export_model(rec: pycolmap.Reconstruction, output: Path, options: InitOptions, caption: list[str] = (),

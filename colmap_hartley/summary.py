@@ -184,10 +184,15 @@ def _what_decides(report: Report, rest: dict[str, ImageSummary]) -> str:
     if not report.made_model:
         return "no model was made to settle them"
     missing = [n for n, im in rest.items() if not im.registered]
+    held = [im for im in rest.values() if im.final_sigma is not None]
+    ok = sum(im.final_sigma.trusted for im in held)
+    cal = report.options.get("calibration", {})
+    bound = cal.get("claim_max_error", 0.1) / cal.get("claim_tail_z", 5.0)
+    settled = (f"bundle adjustment settled their focal lengths (focal_final; {ok} of {len(held)} now \"ok\": "
+               f"sigma within {bound:.0%})")
     if not missing:
-        return "the model holds all of them: bundle adjustment settled their focal lengths (focal_final, focals.png)"
-    return (f"bundle adjustment settled those in the model (focal_final); {_plural(len(missing), 'image')} "
-            f"not registered: {_names(missing)}")
+        return "the model holds all of them: " + settled
+    return f"{settled}; {_plural(len(missing), 'image')} not registered: {_names(missing)}"
 
 
 def _model_verdict(report: Report) -> list[str]:

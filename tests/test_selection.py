@@ -1,6 +1,7 @@
 """Model selection after mapping (camera sharing, principal points) on small synthetic models with exact
 truth and Gaussian noise; about 20 s."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -411,3 +412,31 @@ def test_a_covariance_colmap_refuses_leaves_no_sigma_and_no_crash(monkeypatch, c
     with caplog.at_level("WARNING"):
         assert intrinsic_covariance(rec, options=OPTIONS, num_threads=1) == {}
     assert "no focal_final_sigma" in caplog.text
+
+
+def test_the_sigma_after_mapping_covers_a_principal_point_held_at_a_wrong_centre():
+    """Six cameras whose principal points are 80-150 px off the centre, held there (the per-camera
+    rules block them all): every focal is biased. The covariance alone does not cover that bias; with
+    the spread between the decision's two fits (centre, free) every error is within 2 sigma."""
+    from colmap_hartley.selection.stage import Selection
+    from colmap_hartley.selection.uncertainty import model_sigmas
+
+    focals = [1150.0] * 6
+    rng = np.random.default_rng(7)
+    pps = [(W / 2 + rng.choice([-1, 1]) * rng.uniform(80, 150), H / 2 + rng.uniform(-60, 60)) for _ in focals]
+    rec = synthetic(focals, pps=pps, shared=False, noise=0.3)
+    blocked = dataclasses.replace(OPTIONS, pp_max_focal_sigma=1e-6)  # no camera passes: all stay at the centre
+    obs = observations(rec)
+    fixed = refine(rec, "fixed", obs=obs, options=blocked, num_threads=1)
+    fit, d = select_principal_points(fixed, blocked, num_threads=1, obs=obs)
+    assert not d.freed
+    err = np.abs(np.log1p(focal_errors(fit.rec, focals)))
+    spread = Selection(fit.rec, [d]).focal_spread()
+    alone = model_sigmas(fit.rec, blocked, num_threads=1, pp_prior=0.01)
+    with_spread = model_sigmas(fit.rec, blocked, num_threads=1, pp_prior=0.01, model_spread=spread)
+    cams = [fit.rec.images[i + 1].camera_id for i in range(len(focals))]
+    s_alone = np.array([alone[c].focal for c in cams])
+    s_with = np.array([with_spread[c].focal for c in cams])
+    assert np.mean(err <= 2 * s_alone) < 0.5, (err, s_alone)  # the covariance alone misses most
+    assert np.all(err <= 2 * s_with), (err, s_with)
+    assert np.allclose(s_with, np.hypot(s_alone, [spread[c] for c in cams]))

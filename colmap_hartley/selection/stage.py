@@ -10,6 +10,7 @@ residuals are not Gaussian noise (docs/measurements.md, "Model selection after m
 from __future__ import annotations
 
 import logging
+import math
 import os
 import time
 from collections.abc import Callable, Iterable
@@ -19,7 +20,7 @@ from enum import StrEnum
 import pycolmap
 
 from colmap_hartley.selection.camera_sharing import select_cameras
-from colmap_hartley.selection.decisions import Choice, Decision
+from colmap_hartley.selection.decisions import Choice, Decision, DecisionKind
 from colmap_hartley.selection.mapper import MapperRun, mapper_refinement
 from colmap_hartley.selection.observations import TrimStats, observations, trim_outliers
 from colmap_hartley.selection.options import SelectionOptions
@@ -63,6 +64,17 @@ class Selection:
     @property
     def freed(self) -> list[int]:
         return [c for d in self.decisions for c in d.freed]
+
+    def focal_spread(self) -> dict[int, float]:
+        """camera -> |log| of its focal's change between the principal-point decision's two fits (every
+        principal point at the centre, every one free); an unusable free fit counts as no change."""
+        out = {}
+        for d in self.decisions:
+            if d.what is DecisionKind.PRINCIPAL_POINTS:
+                for v in d.stats.per_camera:
+                    if v.focal_centre > 0 and v.focal_free > 0:  # (NaN fails both)
+                        out[v.camera_id] = abs(math.log(v.focal_free / v.focal_centre))
+        return out
 
     def to_json(self) -> dict:
         return {"decisions": [d.to_json() for d in self.decisions], "mapper": jsonable(self.mapper),

@@ -35,6 +35,8 @@ class CameraSigma:
     noise_px: float  # the reprojection noise sigma the covariance was scaled by
     focal_marginal: float = float("nan")  # relative, the principal point an unknown of the covariance
     focal_conditional: float = float("nan")  # relative, given the principal point where the model has it
+    focal_model: float = 0.0  # relative: the focal's change between principal points at the centre and free
+    trusted: bool = False  # "ok": `focal` within the bound an "ok" before mapping has (set by the caller)
 
 
 def _noise_sigma(rec: pycolmap.Reconstruction, num_intrinsics: int) -> float:
@@ -61,10 +63,15 @@ def _held_focal_variance(c: np.ndarray, f_rows: list[int], p_rows: list[int], pr
 
 
 def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num_threads: int,
-                 free_principal_points: set[int] = frozenset(), pp_prior: float = 0.0) -> dict[int, CameraSigma]:
+                 free_principal_points: set[int] = frozenset(), pp_prior: float = 0.0,
+                 model_spread: dict[int, float] | None = None) -> dict[int, CameraSigma]:
     """camera_id -> its sigmas in `rec` as it is (no refinement); {} when the covariance fails (a
     degenerate model). `free_principal_points`: the cameras whose principal point the model frees; the
-    others are held at the centre, which is `pp_prior` x the larger side off per axis (one std)."""
+    others are held at the centre, which is `pp_prior` x the larger side off per axis (one std).
+    `model_spread`: camera -> |log| of its focal's change between the model selection's two fits
+    (every principal point at the centre, every one free), added in quadrature: the covariance
+    describes the noise of the chosen model, and which model is right is uncertain too (on the
+    rendered bench the covariance alone covered 62 % of the errors at 2 sigma; docs/reliability.md)."""
     pp_nuisance = rec.num_reg_images() >= options.pp_min_images
     cov = intrinsic_covariance(rec, principal_point_free=pp_nuisance, options=options, num_threads=num_threads)
     if not cov:
@@ -93,6 +100,7 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
                 f_var = _held_focal_variance(c, f_rows, rows, prior_var)
                 conditional = _held_focal_variance(c, f_rows, rows, 0.0)
         rel = noise / focal
-        out[int(cid)] = CameraSigma(int(cid), rel * math.sqrt(f_var), pp, noise, rel * math.sqrt(marginal),
-                                    rel * math.sqrt(conditional))
+        spread = (model_spread or {}).get(int(cid), 0.0)
+        out[int(cid)] = CameraSigma(int(cid), math.hypot(rel * math.sqrt(f_var), spread), pp, noise,
+                                    rel * math.sqrt(marginal), rel * math.sqrt(conditional), spread)
     return out

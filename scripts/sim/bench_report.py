@@ -212,7 +212,10 @@ def write_report(rows: list[dict], out: Path) -> dict:
               "camera sharing": sharing_table(rows),
               "lens": lens_table(rows), "pairs": pair_table(rows)}
     if any("focal_final_sigma" in im for r in rows for im in r["images"].values()):
-        tables["focal after mapping"] = claim_table(rows, "focal_final", "focal_final_sigma", None)
+        if any("focal_final_status" in im for r in rows for im in r["images"].values()):
+            tables["focal after mapping (ok)"] = claim_table(rows, "focal_final", "focal_final_sigma",
+                                                             "focal_final_status")
+        tables["focal after mapping (every value)"] = claim_table(rows, "focal_final", "focal_final_sigma", None)
     errors = [r for r in rows if r.get("error")]
     text = [f"# Bench: {len(rows)} collections ({len(errors)} with an error)\n"]
     for name, t in tables.items():

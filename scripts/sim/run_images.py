@@ -65,7 +65,7 @@ def _final_parts(summary) -> dict:
     fs = getattr(summary, "final_sigma", None)
     if fs is not None:
         out.update(final_sigma_marginal=_fin(fs.focal_marginal), final_sigma_conditional=_fin(fs.focal_conditional),
-                   final_noise_px=_fin(fs.noise_px))
+                   final_noise_px=_fin(fs.noise_px), final_sigma_model=_fin(fs.focal_model))
     v = getattr(summary, "pp_decision", None)
     if v is not None:
         out.update(focal_pp_centre=_fin(v.focal_centre), focal_pp_free=_fin(v.focal_free), pp_determined=v.determined,
@@ -95,7 +95,8 @@ def score_collection(seed: int, stratum: str | None = None, spec: Spec | None = 
         for name, t in truth.items():
             im = report.get("images", {}).get(name) or {}
             row = dict(t)
-            for key in ("focal_init", "focal_sigma", "focal_final", "focal_final_sigma", "pp_final", "pp_freed",
+            for key in ("focal_init", "focal_sigma", "focal_final", "focal_final_sigma", "focal_final_status", "pp_final",
+                        "pp_freed",
                         "k1_init", "k1_final", "registered", "camera_id"):
                 row[key] = im.get(key)
             row["status"] = im.get("focal_status_code", im.get("focal_status"))
