@@ -20,8 +20,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -46,6 +47,24 @@ def _score(level: str, seed: int, stratum: str | None, max_views: int | None = N
     return score_collection(seed, stratum, spec=dataclasses.replace(spec, num_views=min(spec.num_views, max_views)))
 
 
+def _score_apart(level: str, seed: int, stratum: str | None, max_views: int | None) -> dict:
+    """`_score` in a process of its own: a collection that kills its process (a native crash, a COLMAP
+    check that aborts) becomes a row with the error instead of ending the run."""
+    cmd = [sys.executable, __file__, "one", "--level", level, "--seed", str(seed)]
+    cmd += ["--stratum", stratum] if stratum else []
+    cmd += ["--max_views", str(max_views)] if max_views is not None else []
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    lines = proc.stdout.strip().splitlines()
+    if proc.returncode == 0 and lines:
+        try:
+            return json.loads(lines[-1])
+        except ValueError:
+            pass
+    tail = (proc.stderr.strip().splitlines() or ["no output"])[-1][:300]
+    return {"seed": seed, "level": level, "spec": {"stratum": stratum}, "images": {},
+            "error": f"crashed (exit {proc.returncode}): {tail}", "registered": None, "seconds": None}
+
+
 def _done(path: Path) -> set[int]:
     if not path.exists():
         return set()
@@ -65,14 +84,22 @@ def run(args) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     seeds = [s for s in range(args.first, args.first + args.count) if s not in _done(out)]
     bar = tqdm(total=len(seeds), desc=f"bench ({args.level})", unit="collection", disable=args.quiet)
-    with out.open("a") as fh, ProcessPoolExecutor(args.workers) as pool:
-        futures = {pool.submit(_score, args.level, s, args.stratum, args.max_views): s for s in seeds}
+    # rendered collections each in a process of their own (a crash is a row); match-level ones on a pool
+    apart = args.level == "images"
+    with out.open("a") as fh, (ThreadPoolExecutor if apart else ProcessPoolExecutor)(args.workers) as pool:
+        futures = {pool.submit(_score_apart if apart else _score, args.level, s, args.stratum, args.max_views): s
+                   for s in seeds}
         for fut in as_completed(futures):
             row = fut.result()
             fh.write(json.dumps(row) + "\n")
             fh.flush()
             bar.update(1)
     bar.close()
+    return 0
+
+
+def one(args) -> int:
+    print(json.dumps(_score(args.level, args.seed, args.stratum, args.max_views)))
     return 0
 
 
@@ -96,11 +123,16 @@ def main(argv=None) -> int:
     r.add_argument("--workers", type=int, default=2)
     r.add_argument("--out", default="bench/matches.jsonl")
     r.add_argument("-q", "--quiet", action="store_true")
+    o = sub.add_parser("one", help="score one collection, its row on stdout (what `run` runs per seed)")
+    o.add_argument("--level", choices=["matches", "images"], default="matches")
+    o.add_argument("--seed", type=int, required=True)
+    o.add_argument("--stratum", default=None)
+    o.add_argument("--max_views", type=int, default=None)
     s = sub.add_parser("report", help="tables and plots of result files")
     s.add_argument("results", nargs="+")
     s.add_argument("--out", default="bench/report")
     args = p.parse_args(argv)
-    return run(args) if args.command == "run" else report(args)
+    return {"run": run, "one": one, "report": report}[args.command](args)
 
 
 if __name__ == "__main__":

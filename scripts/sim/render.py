@@ -62,7 +62,10 @@ def photograph(faces: list[demo.Face], R: np.ndarray, t: np.ndarray, size: tuple
     # Where the lens takes the frame's corners and edge midpoints: the pinhole source must cover them.
     edge = np.array([[0, 0], [w, 0], [0, h], [w, h], [w / 2, 0], [w / 2, h], [0, h / 2], [w, h / 2]], float)
     src = _undistort((edge - pp) / focal, k1) * focal + pp
-    margin = int(np.ceil(max(0.0, -src.min(), (src - [w, h]).max()))) + 4
+    # (capped: where a strong barrel lens folds, no radius maps to the corner and Newton runs off; seeds
+    # 5112 and 5131 asked for 170-million-pixel sources and the bench's worker was killed for memory)
+    over = np.nan_to_num(max(0.0, -src.min(), (src - [w, h]).max()), nan=np.inf)
+    margin = int(np.ceil(min(over, max(w, h)))) + 4
     cam = demo.CameraTruth("src", w + 2 * margin, h + 2 * margin, focal, (pp[0] + margin, pp[1] + margin), R, t)
     pinhole = demo.render(faces, cam)
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)

@@ -95,9 +95,8 @@ def score_collection(seed: int, stratum: str | None = None, spec: Spec | None = 
         for name, t in truth.items():
             im = report.get("images", {}).get(name) or {}
             row = dict(t)
-            for key in ("focal_init", "focal_sigma", "focal_final", "focal_final_sigma", "focal_final_status", "pp_final",
-                        "pp_freed",
-                        "k1_init", "k1_final", "registered", "camera_id"):
+            for key in ("focal_init", "focal_sigma", "focal_final", "focal_final_sigma", "focal_final_status",
+                        "pp_final", "pp_freed", "k1_init", "k1_final", "registered", "camera_id"):
                 row[key] = im.get(key)
             row["status"] = im.get("focal_status_code", im.get("focal_status"))
             row["focal"] = _fin(row.pop("focal_init"))
