@@ -80,3 +80,38 @@ def test_special_strata_no_ok_claim_far_off(stratum):
     for im in row["images"].values():
         if im["status"] == "ok":
             assert abs(im["log_error"]) <= math.log(1.1), im
+
+
+def test_a_collection_that_kills_its_process_is_a_row_not_the_end_of_the_run(monkeypatch):
+    """Rendered collections run in processes of their own: one killed (here by a signal, as the kernel's
+    out-of-memory killer did) is recorded with its error."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import simulate
+
+    def killed(cmd, **kwargs):
+        assert cmd[2:4] == ["one", "--level"]
+        return subprocess.CompletedProcess(cmd, -9, stdout="", stderr="")
+
+    monkeypatch.setattr(simulate.subprocess, "run", killed)
+    row = simulate._score_apart("images", 11, None, 4)
+    assert row["seed"] == 11 and row["images"] == {} and row["error"].startswith("crashed (exit -9)")
+
+
+def test_a_lens_that_folds_renders_a_frame_of_bounded_size(monkeypatch):
+    """k1 -0.25 on a wide frame: no radius reaches the corners (the lens folds); the source frame stays
+    within three times the frame's side instead of asking for hundreds of millions of pixels."""
+    import numpy as np
+    import render
+
+    seen = {}
+
+    def fake_render(faces, cam):
+        seen["size"] = (cam.width, cam.height)
+        return np.zeros((cam.height, cam.width, 3), np.uint8)
+
+    w, h = 640, 480
+    monkeypatch.setattr(render.demo, "render", fake_render)
+    image, photo = render.photograph([], np.eye(3), np.zeros(3), (w, h), 0.45 * w, np.array([w / 2, h / 2]),
+                                     -0.25, None, 1.0)
+    assert image.shape[:2] == (h, w) and photo.focal > 0
+    assert max(seen["size"]) <= 3 * max(w, h) + 8
