@@ -242,7 +242,10 @@ def final_sigmas(result: mapping.MappingResult, chosen: model_selection.Selectio
                           pp_prior=options.calibration.principal_point_sigma,
                           model_spread=chosen.focal_spread() if chosen is not None else None)
     bound = options.calibration.max_claim_sigma  # the same promise as "ok" before mapping
-    return {c: dataclasses.replace(s, trusted=s.focal <= bound) for c, s in sigmas.items()}
+    # Two views hold the principal points fixed (they cannot separate them from the pose), so the sigma
+    # leaves them out: on the rendered bench 3 of 10 two-view values under 2 % were within 2 sigma
+    views = best.num_reg_images() >= options.selection.pp_min_images
+    return {c: dataclasses.replace(s, trusted=views and s.focal <= bound) for c, s in sigmas.items()}
 
 
 def export_model(rec: pycolmap.Reconstruction, output: Path, options: InitOptions, caption: list[str] = (),

@@ -440,3 +440,21 @@ def test_the_sigma_after_mapping_covers_a_principal_point_held_at_a_wrong_centre
     assert np.mean(err <= 2 * s_alone) < 0.5, (err, s_alone)  # the covariance alone misses most
     assert np.all(err <= 2 * s_with), (err, s_with)
     assert np.allclose(s_with, np.hypot(s_alone, [spread[c] for c in cams]))
+
+
+def test_a_two_view_model_gives_no_ok_focal_after_mapping():
+    """Two views hold the principal points fixed and the sigma leaves them out: however small it is, no
+    "ok"; the same scene in four views is "ok" where its sigma is within the bound."""
+    from types import SimpleNamespace
+
+    from colmap_hartley import stages
+    from colmap_hartley.options import load_options
+
+    options = load_options(None, {})
+    for views, expect in ((2, False), (4, True)):
+        rec = synthetic([1200.0] * views, shared=False, noise=0.1, n_points=1500)
+        sigmas = stages.final_sigmas(SimpleNamespace(best=rec), None, options)
+        small = [s for s in sigmas.values() if s.focal <= options.calibration.max_claim_sigma]
+        assert small, sigmas
+        assert all(s.trusted is expect for s in small) and not any(s.trusted for s in sigmas.values()
+                                                                  if s not in small), (views, sigmas)
