@@ -82,7 +82,8 @@ def run(args) -> int:
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    seeds = [s for s in range(args.first, args.first + args.count) if s not in _done(out)]
+    done = _done(out)  # (once: a thousand-row file takes a second to parse)
+    seeds = [s for s in range(args.first, args.first + args.count) if s not in done]
     bar = tqdm(total=len(seeds), desc=f"bench ({args.level})", unit="collection", disable=args.quiet)
     # rendered collections each in a process of their own (a crash is a row); match-level ones on a pool
     apart = args.level == "images"
