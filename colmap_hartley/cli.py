@@ -32,8 +32,9 @@ What it writes:
   OUTPUT/init/            the two-view model (COLMAP binary format).
   OUTPUT/sparse/0, 1 ...  the reconstruction(s): open with COLMAP's GUI, pycolmap.Reconstruction.
   OUTPUT/points.ply       coloured sparse points;  OUTPUT/points.png  a rendering of points and cameras.
-  OUTPUT/report.json      per image focal_init, focal_status, focal_sigma, focal_final; per pair
-                          inliers, conditioning, status, f1, f2; the initial pair; timings.
+  OUTPUT/report.json      per image focal_init, focal_status, focal_sigma before mapping and
+                          focal_final, focal_final_sigma, focal_final_status after ("ok": sigma
+                          <= 2 %); per pair inliers, conditioning, status, f1, f2; timings.
 
 Examples:
   colmap-hartley init --demo                                          built-in scene, no data needed
