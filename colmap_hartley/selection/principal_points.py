@@ -178,23 +178,23 @@ def _fit_chosen(fixed: Fit, free: Fit, test_all: NestedTest | None, chosen: set[
     """The model with the principal points of `chosen` free, its test against `fixed`, the cameras
     freed (none unless that model passes the F-test and BIC), and the test of that subset against
     every principal point free. When the data reject the subset for the all-free model (F-test and
-    BIC at the same level), every camera whose free estimate stays inside the image (`inside`, all of
-    them) is freed: a principal point held at a wrong centre biases every camera of the model
+    BIC at the same level), every camera is freed, if every free estimate stays inside the image
+    (`inside` holds every camera): a principal point held at a wrong centre biases every camera of the model
     (seen on the bench: one cropped photo held at its centre took seven focal lengths 15-25 % off)."""
     if not chosen:
         return fixed, None, set(), None
+    everyone = set(fixed.rec.cameras)
     against_all = None
-    if chosen == set(fixed.rec.cameras):
+    if chosen == everyone:
         out, final_test = free, test_all
     else:
         out = refine(fixed.rec, "pp free (subset)", obs=obs, refine_pp=chosen, options=options,
                      num_threads=num_threads)
-        if free.usable and out.usable and inside == set(fixed.rec.cameras):
+        if free.usable and out.usable and inside == everyone:
             against_all = nested_test(out, free, alpha=options.alpha)
-            if against_all.prefers_large:
-                out, final_test = free, test_all
-                chosen = set(fixed.rec.cameras)
-        if chosen != set(fixed.rec.cameras):
+        if against_all is not None and against_all.prefers_large:
+            out, final_test, chosen = free, test_all, everyone
+        else:
             final_test = nested_test(fixed, out, alpha=options.alpha)
     if not (final_test.prefers_large and out.usable):
         return fixed, final_test, set(), against_all
