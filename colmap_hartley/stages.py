@@ -240,7 +240,7 @@ def final_sigmas(result: mapping.MappingResult, chosen: model_selection.Selectio
     freed = set(chosen.freed) if chosen is not None else set()
     sigmas = model_sigmas(best, options.selection, num_threads=options.num_threads, free_principal_points=freed,
                           pp_prior=options.calibration.principal_point_sigma,
-                          model_spread=chosen.focal_spread() if chosen is not None else None)
+                          model_spread=chosen.focal_spread() if chosen is not None else None, seed=options.seed)
     bound = options.calibration.max_claim_sigma  # the same promise as "ok" before mapping
     # Two views hold the principal points fixed (they cannot separate them from the pose), so the sigma
     # leaves them out: on the rendered bench 3 of 10 two-view values under 2 % were within 2 sigma

@@ -69,12 +69,13 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SIZES = (25, 50, 100, 200, 400)
-METHODS = ("ours", "plain")
+METHODS = ("ours", "ours-global", "plain")  # ours-global: ours with COLMAP's global mapper
 RESULTS_VERSION = 1
 # The per-pair stages of ours: robust F of the verified pairs ("pairs") and the lens and focal bootstrap
 # over them ("calibrate"); issue 11 wants the per-pair work at most a quarter of the matching time. Both
 # are shown: "pairs" alone and the two together.
 PER_PAIR_STAGES, PER_PAIR_TARGET = ("pairs", "calibrate"), 0.25
+SELECT_TARGET = 0.10  # issue 22: the model selection after mapping at most a tenth of mapping
 # The order of the stages in the tables where the runs do not tell (they are merged with what the
 # reports hold: a new stage takes its place after the stage it follows).
 KNOWN_STAGES = ("prepare", "extract", "match", "read", "split", "pairs", "calibrate", "seed", "write", "map",
@@ -334,11 +335,12 @@ def _focal_errors(focals: dict[str, float], truth: dict[str, float]) -> dict:
             "n": len(errs)}
 
 
-def run_ours(scene: Path, work: Path, threads: int, seed: int, marks: StageMarks) -> dict:
+def run_ours(scene: Path, work: Path, threads: int, seed: int, marks: StageMarks, mapper: str = "incremental") -> dict:
     from colmap_hartley import pipeline
     from colmap_hartley.options import load_options
 
-    options = load_options(None, {"num_threads": threads, "seed": seed, "export": {"render": False}})
+    options = load_options(None, {"num_threads": threads, "seed": seed, "export": {"render": False},
+                                  "mapping": {"mapper": mapper}})
     db = work / "database.db"
     handler = StageLog(marks)
     for name in ("colmap_hartley", "colmap_hartley.pipeline"):
@@ -434,11 +436,15 @@ def child(args) -> None:
 
     pycolmap.logging.minloglevel = 2
     scene, work = Path(args.scene), Path(args.work)
-    if args.method == "ours":
+    if args.method.startswith("ours"):
         from colmap_hartley import pipeline  # noqa: F401  imported before the clock, as plain's pycolmap
     base = _status_kb("/proc/self/status", ("VmRSS",)).get("VmRSS")
     marks = StageMarks()
-    res = (run_ours if args.method == "ours" else run_plain)(scene, work, args.threads, args.seed, marks)
+    if args.method == "plain":
+        res = run_plain(scene, work, args.threads, args.seed, marks)
+    else:
+        res = run_ours(scene, work, args.threads, args.seed, marks,
+                       mapper="global" if args.method == "ours-global" else "incremental")
     res["base_mb"] = _mb(base)
     res["hwm_reset"] = marks.can_reset
     truth = {n: v["focal"] for n, v in json.loads((scene / "truth.json").read_text())["images"].items()}
@@ -652,7 +658,7 @@ def summarize(data: dict, sizes: list[int], methods: list[str]) -> str:
         common = [s for s in ("extract", "match", "map") if s in stages]
         hdr = ["N", "ours s", "plain s", "wall ours/plain", "ours MB", "plain MB", "peak ours/plain",
                *[f"{s} ours/plain" for s in common], f"ours {PER_PAIR_STAGES[0]}/match",
-               f"ours ({' + '.join(PER_PAIR_STAGES)})/match", "pairs matched ours / plain"]
+               f"ours ({' + '.join(PER_PAIR_STAGES)})/match", "ours select/map", "pairs matched ours / plain"]
         lines.append("| " + " | ".join(hdr) + " |")
         lines.append("|---|" + "---:|" * (len(hdr) - 1))
         for n in sorted({r["n"] for r in ok}):
@@ -666,6 +672,9 @@ def summarize(data: dict, sizes: list[int], methods: list[str]) -> str:
             for part in (walls[0], None if None in walls else sum(walls)):
                 share = _ratio(part, match_s)
                 row.append(share + (" (over)" if share != "-" and float(share) > PER_PAIR_TARGET else ""))
+            select_share = _ratio(stage_figures(o, "select")[0], stage_figures(o, "map")[0])
+            row.append(select_share + (" (over)" if select_share != "-" and float(select_share) > SELECT_TARGET
+                                       else ""))
             pairs = [_med(r["db"]["matched_pairs"] for r in g) for g in (o, p)]
             row.append(" / ".join("-" if v is None else f"{v:.0f}" for v in pairs))
             lines.append("| " + " | ".join(row) + " |")

@@ -363,7 +363,7 @@ def test_selection_records_keep_the_report_keys():
     run = MapperRun(ModelSize(5, 100), ModelSize(6, 120), [7], False, 1.5)
     trim = TrimStats(1000, 12, 0.2, float("nan"), 120, 118)
     sel = Selection(None, [], [Staged(SelectionStage.CAMERAS_SPLIT, run)],
-                    [Staged(SelectionStage.PRINCIPAL_POINTS_FREED, trim)], seconds=2.0004)
+                    [Staged(SelectionStage.PRINCIPAL_POINTS_FREED, trim)], seconds=2.0004, observations_used=900)
     assert sel.to_json() == {
         "decisions": [],
         "mapper": [{"stage": "cameras split", "before": {"registered": 5, "points": 100},
@@ -371,7 +371,7 @@ def test_selection_records_keep_the_report_keys():
                     "refine_principal_point": False, "seconds": 1.5}],
         "outliers_removed": [{"stage": "principal points freed", "observations": 1000, "removed": 12,
                               "sigma_px": 0.2, "bound_px": None, "points_before": 120, "points_after": 118}],
-        "seconds": 2.0}
+        "observations_used": 900, "seconds": 2.0}
     assert list(sel.to_json()["mapper"][0]) == ["stage", "before", "after", "newly_registered",
                                                 "refine_principal_point", "seconds"]
     assert list(sel.to_json()["outliers_removed"][0]) == ["stage", "observations", "removed", "sigma_px", "bound_px",
@@ -458,3 +458,75 @@ def test_a_two_view_model_gives_no_ok_focal_after_mapping():
         assert small, sigmas
         assert all(s.trusted is expect for s in small) and not any(s.trusted for s in sigmas.values()
                                                                   if s not in small), (views, sigmas)
+
+
+def test_a_subset_of_tracks_keeps_whole_tracks_every_image_and_the_budget():
+    from colmap_hartley.selection.subsample import subsample_tracks
+
+    rec = synthetic([1200.0] * 6, shared=False, noise=0.3, n_points=2000)
+    full = observations(rec)
+    same, obs = subsample_tracks(rec, len(full.image_ids), min_per_image=100, seed=0)
+    assert same is rec and not obs.subsampled and obs.share(rec) is None  # under the bound: the model itself
+    budget = len(full.image_ids) // 4
+    sub, obs = subsample_tracks(rec, budget, min_per_image=400, seed=1)
+    assert obs.subsampled and 0.9 * budget <= len(obs.image_ids) <= budget + 6 * 400
+    assert sub.num_reg_images() == rec.num_reg_images() and rec.num_points3D() > sub.num_points3D()
+    for pid, p in sub.points3D.items():  # whole tracks: every kept point keeps every view it had
+        assert p.track.length() == rec.points3D[pid].track.length()
+    kept = dict(zip(*np.unique(obs.image_ids, return_counts=True)))
+    assert all(kept[i] >= min(400, n) for i, n in obs.full_counts.items()), kept
+    again = observations(sub)  # the observations given are the subset's own, in its order
+    assert np.array_equal(again.point_ids, obs.point_ids) and np.allclose(again.xy, obs.xy)
+    share = obs.share(sub)
+    assert all(0.2 < s < 0.6 for s in share.values()), share
+    _, other = subsample_tracks(rec, budget, min_per_image=400, seed=1)
+    assert np.array_equal(other.point_ids, obs.point_ids)  # seeded
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_covariance_of_a_subset_of_tracks_scaled_by_its_share_is_the_whole_models(seed):
+    """Independent of the scaling: the whole model's own covariance. A quarter of the tracks, scaled by each
+    camera's share, gives its focal and principal-point standard errors within 15 %."""
+    from colmap_hartley.selection.subsample import subsample_tracks
+
+    rec = synthetic([1100.0, 1200.0, 1300.0, 1250.0, 1150.0], shared=False, noise=0.3, n_points=3000, seed=seed)
+    whole = intrinsic_covariance(rec, options=OPTIONS, num_threads=1)
+    sub, obs = subsample_tracks(rec, rec.compute_num_observations() // 4, min_per_image=100, seed=seed)
+    part = intrinsic_covariance(sub, options=OPTIONS, num_threads=1, share=obs.share(sub))
+    unscaled = intrinsic_covariance(sub, options=OPTIONS, num_threads=1)
+    for cid, c in whole.items():
+        ratio = np.sqrt(np.diag(part[cid])[:3] / np.diag(c)[:3])  # focal, cx, cy
+        assert np.all(np.abs(ratio - 1) < 0.15), (cid, ratio)
+        assert np.all(np.sqrt(np.diag(unscaled[cid])[:3] / np.diag(c)[:3]) > 1.6)  # what the scaling mends
+
+
+def test_the_selection_on_a_subset_of_tracks_frees_the_principal_points_and_returns_the_whole_model():
+    """The off-centre principal points of six cameras are freed from a third of the tracks as from all of
+    them; the model handed back is the whole one (every point), with focal lengths within 1 %."""
+    from colmap_hartley.selection import stage as stage_module
+
+    focals = [1150.0] * 6
+    rng = np.random.default_rng(3)
+    pps = [(W / 2 + rng.uniform(-120, 120), H / 2 + rng.uniform(-90, 90)) for _ in focals]
+    rec = synthetic(focals, pps=pps, shared=False, noise=0.3, n_points=2100)
+    options = dataclasses.replace(OPTIONS, max_observations=rec.compute_num_observations() // 3)
+    seen = []
+
+    def mapper(model, *args, **kwargs):  # the mapper's hand-back, without a database: the model as given
+        seen.append(model.num_points3D())
+        return pycolmap.Reconstruction(model), MapperRun(ModelSize(0, 0), ModelSize(0, 0), [], False, 0.0)
+
+    stage_module.mapper_refinement, real = mapper, stage_module.mapper_refinement
+    try:
+        sel = stage_module.select_model(rec, options, num_threads=1, seed=0, write_split=lambda m: m,
+                                        db_path="unused.db")
+    finally:
+        stage_module.mapper_refinement = real
+    assert sel.observations_used <= options.max_observations + 600 < rec.compute_num_observations()
+    assert sel.freed == sorted(rec.cameras), sel.decisions[-1].why
+    assert seen == [rec.num_points3D()]  # the whole model goes to the mapper, with the chosen intrinsics
+    assert sel.model.num_points3D() > 0.9 * rec.num_points3D()  # (less the trimmed observations' points)
+    for cid, cam in sel.model.cameras.items():
+        true = pps[cid - 1]
+        assert math.hypot(cam.principal_point_x - true[0], cam.principal_point_y - true[1]) < 5
+    assert np.all(np.abs(focal_errors(sel.model, focals)) < 0.01)

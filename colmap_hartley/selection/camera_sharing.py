@@ -52,9 +52,10 @@ class SplitStats:
 
 
 def _focal_changes(group: list[int], current: Fit, split: Fit, camera_id: int, sigma_px: float, *,
-                   options: SelectionOptions, num_threads: int) -> list[ImageFocalChange]:
+                   obs: Observations, options: SelectionOptions, num_threads: int) -> list[ImageFocalChange]:
     shared_f = mean_focal(current.rec.cameras[camera_id])
-    nuisance = intrinsic_covariance(split.rec, principal_point_free=True, options=options, num_threads=num_threads)
+    nuisance = intrinsic_covariance(split.rec, principal_point_free=True, options=options, num_threads=num_threads,
+                                    share=obs.share(split.rec))
     changes = []
     for iid in group:
         cam = split.rec.cameras[split.rec.images[iid].camera_id]
@@ -95,7 +96,7 @@ def _camera_decision(rec: pycolmap.Reconstruction, current: Fit, camera_id: int,
     split = refine(split_cameras(current.rec, group), f"camera {camera_id} split", obs=obs, options=options,
                    num_threads=num_threads)
     test = nested_test(current, split, alpha=options.alpha)
-    changes = _focal_changes(group, current, split, camera_id, test.sigma_px, options=options,
+    changes = _focal_changes(group, current, split, camera_id, test.sigma_px, obs=obs, options=options,
                              num_threads=num_threads)
     big = [c for c in changes if abs(c.change) > options.split_min_focal_change
            and np.isfinite(c.z) and c.z > options.split_z]

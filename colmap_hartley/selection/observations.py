@@ -16,6 +16,26 @@ class Observations:
     image_ids: np.ndarray  # [M]
     point_ids: np.ndarray  # [M]
     xy: np.ndarray  # [M, 2]
+    # image -> its observations in the whole model, where these are a subset of its tracks
+    # (`subsample_tracks`); None: these are all of them
+    full_counts: dict[int, int] | None = None
+
+    def share(self, rec: pycolmap.Reconstruction) -> dict[int, float] | None:
+        """camera -> the share of its observations in the whole model that these hold (None: all): the
+        factor from a covariance on these to one on the whole model."""
+        if self.full_counts is None:
+            return None
+        kept: dict[int, int] = {}
+        total: dict[int, int] = {}
+        for iid, n in zip(*np.unique(self.image_ids, return_counts=True)):
+            cid = rec.images[int(iid)].camera_id
+            kept[cid] = kept.get(cid, 0) + int(n)
+            total[cid] = total.get(cid, 0) + self.full_counts[int(iid)]
+        return {c: kept[c] / total[c] for c in kept}
+
+    @property
+    def subsampled(self) -> bool:
+        return self.full_counts is not None
 
 
 @dataclass

@@ -55,10 +55,16 @@ class SelectionOptions:
     # real residuals is far heavier and pulls the principal points. Models that keep the centre are
     # not trimmed (their misfit is the model's). 0: no trim.
     trim_alpha: float = 1e-3
+    # The tests and the sigmas after mapping use a random subset of whole tracks holding about this
+    # many observations (0: all), at least `min_observations_per_image` in every image that has them:
+    # their cost is then bounded whatever the model's size (docs/scaling.md).
+    max_observations: int = 30_000
+    min_observations_per_image: int = 100
 
     def __post_init__(self):
         check_fields(self, positive=("alpha", "split_z", "pp_z", "loss_scale", "max_num_iterations", "tolerance",
                                      "max_alternations", "alternation_tolerance", "pp_min_images"),
-                     non_negative=("pp_min_observations", "trim_alpha"),
+                     non_negative=("pp_min_observations", "trim_alpha", "max_observations",
+                                   "min_observations_per_image"),
                      fractions=("split_min_focal_change", "pp_min_shift", "pp_max_sigma", "pp_max_focal_sigma",
                                 "pp_min_border"))

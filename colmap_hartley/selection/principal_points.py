@@ -146,12 +146,14 @@ def _verdict(e: _Evidence, blockers: list[str], small: list[str], *, any_materia
 
 
 def _counts(rec: pycolmap.Reconstruction, obs: Observations) -> tuple[dict[int, int], dict[int, int]]:
-    """camera -> its registered images, camera -> its observations."""
+    """camera -> its registered images, camera -> its observations (in the whole model, where `obs` is a
+    subset of its tracks)."""
     n_obs = {c: 0 for c in rec.cameras}
     n_img = {c: 0 for c in rec.cameras}
     for iid in rec.reg_image_ids():
         n_img[rec.images[iid].camera_id] += 1
-    for iid, cnt in zip(*np.unique(obs.image_ids, return_counts=True)):
+    counts = obs.full_counts or dict(zip(*np.unique(obs.image_ids, return_counts=True)))
+    for iid, cnt in counts.items():
         n_obs[rec.images[int(iid)].camera_id] += int(cnt)
     return n_img, n_obs
 
@@ -166,7 +168,8 @@ def _all_free(fixed: Fit, *, obs: Observations, options: SelectionOptions, num_t
     if test is not None and test.prefers_large:
         # the standard errors only where the model asks for free principal points: most keep the centre
         t_cov = time.perf_counter()
-        cov = intrinsic_covariance(free.rec, principal_point_free=True, options=options, num_threads=num_threads)
+        cov = intrinsic_covariance(free.rec, principal_point_free=True, options=options, num_threads=num_threads,
+                                   share=obs.share(free.rec))
         sigma = {c: np.sqrt(np.clip(np.diag(m), 0, None)) for c, m in cov.items()}
         free = dataclasses.replace(free, intrinsic_sigma=sigma, seconds=free.seconds + time.perf_counter() - t_cov)
     return free, test, test.sigma_px if test else fixed.sigma

@@ -82,12 +82,15 @@ def _bundle_adjust(rec: pycolmap.Reconstruction, *, refine_pp: bool, constant_ca
 
 
 def intrinsic_covariance(rec: pycolmap.Reconstruction, *, principal_point_free: bool = True,
-                         options: SelectionOptions, num_threads: int) -> dict[int, np.ndarray]:
+                         options: SelectionOptions, num_threads: int, share: dict[int, float] | None = None
+                         ) -> dict[int, np.ndarray]:
     """camera_id -> covariance (unit noise; multiply by sigma^2) of its variable intrinsics, in
     COLMAP's parameter order, at the model AS IT IS (no iteration): the Schur complement over the
     points and poses of the BA problem. With `principal_point_free` the principal point is a
     variable of that problem, so the focal length's variance includes what an unknown principal
-    point adds (the principal point as a nuisance parameter) even where the model keeps it fixed."""
+    point adds (the principal point as a nuisance parameter) even where the model keeps it fixed.
+    `share`: camera -> the share of the whole model's observations `rec` holds (a subset of its tracks:
+    `Observations.share`); the covariance is scaled by it to the whole model's."""
     o = copy.copy(options)
     o.max_num_iterations = 0
     rec = pycolmap.Reconstruction(rec)
@@ -98,7 +101,7 @@ def intrinsic_covariance(rec: pycolmap.Reconstruction, *, principal_point_free: 
     for cid in rec.cameras:
         c = cov.get_other_params_cov(rec.cameras[cid].params)
         if c is not None:
-            out[int(cid)] = np.asarray(c)
+            out[int(cid)] = np.asarray(c) * (share or {}).get(int(cid), 1.0)
     return out
 
 
@@ -119,9 +122,10 @@ def _alternate(rec: pycolmap.Reconstruction, pp_set: set[int], *, obs: Observati
     return usable
 
 
-def _intrinsics(rec: pycolmap.Reconstruction, pp_set: set[int], cov, refine_extra: bool
-                ) -> tuple[int, dict[int, np.ndarray]]:
-    """The number of variable intrinsics, and camera -> their standard errors (unit noise) from `cov`."""
+def _intrinsics(rec: pycolmap.Reconstruction, pp_set: set[int], cov, refine_extra: bool,
+                share: dict[int, float] | None) -> tuple[int, dict[int, np.ndarray]]:
+    """The number of variable intrinsics, and camera -> their standard errors (unit noise) from `cov`,
+    scaled to the whole model's where `rec` holds a `share` of its observations."""
     n_intr = 0
     sig = {}
     for cid in sorted(rec.cameras):
@@ -130,7 +134,7 @@ def _intrinsics(rec: pycolmap.Reconstruction, pp_set: set[int], cov, refine_extr
         if cov is not None:
             c = cov.get_other_params_cov(rec.cameras[cid].params)
             if c is not None and c.shape[0] == len(idx):
-                sig[cid] = np.sqrt(np.clip(np.diag(c), 0, None))
+                sig[cid] = np.sqrt(np.clip(np.diag(c), 0, None) * (share or {}).get(cid, 1.0))
     return n_intr, sig
 
 
@@ -163,7 +167,7 @@ def refine(rec: pycolmap.Reconstruction, label: str, *, obs: Observations, optio
     seconds = time.perf_counter() - t0
     rec.update_point_3d_errors()
     res = residuals(rec, obs)
-    n_intr, sig = _intrinsics(rec, pp_set, cov, options.refine_extra_params)
+    n_intr, sig = _intrinsics(rec, pp_set, cov, options.refine_extra_params, obs.share(rec))
     n_frames = sum(1 for f in rec.frames.values() if f.has_pose)
     n_struct = 3 * rec.num_points3D() + 6 * n_frames - 7
     return Fit(label, rec, float(np.nansum(res ** 2)), int(np.isfinite(res[:, 0]).sum()), n_intr, n_struct,

@@ -20,12 +20,14 @@ from enum import StrEnum
 import pycolmap
 
 from colmap_hartley.selection.camera_sharing import select_cameras
+from colmap_hartley.selection.cameras import reassign_cameras
 from colmap_hartley.selection.decisions import Choice, Decision, DecisionKind
 from colmap_hartley.selection.mapper import MapperRun, mapper_refinement
-from colmap_hartley.selection.observations import TrimStats, observations, trim_outliers
+from colmap_hartley.selection.observations import Observations, TrimStats, observations, trim_outliers
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.principal_points import select_principal_points
 from colmap_hartley.selection.refine import refine
+from colmap_hartley.selection.subsample import subsample_tracks
 from colmap_hartley.serialize import jsonable
 
 logger = logging.getLogger(__name__)
@@ -60,6 +62,7 @@ class Selection:
     mapper: list[Staged] = field(default_factory=list)  # each hand-back to COLMAP's mapper
     trimmed: list[Staged] = field(default_factory=list)  # what `trim_outliers` took out, and where
     seconds: float = 0.0
+    observations_used: int = 0  # by the tests: all the model's, or a subset of its tracks
 
     @property
     def freed(self) -> list[int]:
@@ -78,35 +81,54 @@ class Selection:
 
     def to_json(self) -> dict:
         return {"decisions": [d.to_json() for d in self.decisions], "mapper": jsonable(self.mapper),
-                "outliers_removed": jsonable(self.trimmed), "seconds": round(self.seconds, 3)}
+                "outliers_removed": jsonable(self.trimmed), "observations_used": self.observations_used,
+                "seconds": round(self.seconds, 3)}
+
+
+def _subsample(rec: pycolmap.Reconstruction, options: SelectionOptions, seed: int
+               ) -> tuple[pycolmap.Reconstruction, Observations]:
+    return subsample_tracks(rec, options.max_observations, min_per_image=options.min_observations_per_image,
+                            seed=seed)
+
+
+def _carry(whole: pycolmap.Reconstruction, fitted: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
+    """`whole` (poses, points) with the cameras and the camera of each image that `fitted`, a fit on a
+    subset of its tracks, has."""
+    return reassign_cameras(whole, dict(fitted.cameras.items()),
+                            {int(i): int(im.camera_id) for i, im in fitted.images.items()})
 
 
 def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num_threads: int, seed: int,
                  write_split: Callable[[pycolmap.Reconstruction], pycolmap.Reconstruction],
                  db_path: str | os.PathLike[str], image_names: Iterable[str] = ()) -> Selection:
     """The whole step: (a) camera sharing, then (b) principal points, each tested on the model's
-    observations as they are. After a split, `write_split(model)` writes the new cameras into the
-    database and returns the model with the database's camera ids; a changed model is handed back to
-    COLMAP's mapper (`mapper_refinement`: images not registered yet, re-triangulation, global BA,
-    filtering), with the principal points held where (b) put them, and bundle-adjusted once more
-    with the chosen freedoms, outliers out first (docs/measurements.md, "Outliers and the principal
-    point"). `image_names` (default: all) are the images the mapper may register."""
+    observations as they are (on a random subset of its tracks beyond `options.max_observations`: the
+    chosen intrinsics are then carried to the whole model). After a split, `write_split(model)` writes
+    the new cameras into the database and returns the model with the database's camera ids; a changed
+    model is handed back to COLMAP's mapper (`mapper_refinement`: images not registered yet,
+    re-triangulation, global BA, filtering), with the principal points held where (b) put them, and
+    bundle-adjusted once more with the chosen freedoms, outliers out first (docs/measurements.md,
+    "Outliers and the principal point"). `image_names` (default: all) are the images the mapper may
+    register."""
     t0 = time.perf_counter()
     image_names = list(image_names)
-    obs = observations(rec)
-    fit, decisions = select_cameras(rec, options, num_threads=num_threads, obs=obs)
-    out = Selection(fit.rec, list(decisions))
+    sub, obs = _subsample(rec, options, seed)
+    fit, decisions = select_cameras(sub, options, num_threads=num_threads, obs=obs)
+    out = Selection(rec if obs.subsampled else fit.rec, list(decisions), observations_used=len(obs.image_ids))
     if any(d.choice is Choice.SPLIT for d in decisions):
-        cur, run = mapper_refinement(write_split(fit.rec), db_path, refine_principal_point=False,
+        chosen = _carry(rec, fit.rec) if obs.subsampled else fit.rec
+        rec, run = mapper_refinement(write_split(chosen), db_path, refine_principal_point=False,
                                      num_threads=num_threads, seed=seed, image_names=image_names)
         out.mapper.append(Staged(SelectionStage.CAMERAS_SPLIT, run))
-        obs = observations(cur)
-        fit = refine(cur, "pp at centre", obs=obs, options=options, num_threads=num_threads)
+        sub, obs = _subsample(rec, options, seed)
+        out.observations_used = len(obs.image_ids)
+        fit = refine(sub, "pp at centre", obs=obs, options=options, num_threads=num_threads)
     fit, dpp = select_principal_points(fit, options, num_threads=num_threads, obs=obs)
     out.decisions.append(dpp)
-    out.model = fit.rec
+    out.model = rec if obs.subsampled else fit.rec
     if dpp.freed:
-        cur, run = mapper_refinement(fit.rec, db_path, refine_principal_point=False, num_threads=num_threads,
+        chosen = _carry(rec, fit.rec) if obs.subsampled else fit.rec
+        cur, run = mapper_refinement(chosen, db_path, refine_principal_point=False, num_threads=num_threads,
                                      seed=seed, image_names=image_names)
         out.mapper.append(Staged(SelectionStage.PRINCIPAL_POINTS_FREED, run))
         cur, trimmed = trim_outliers(cur, options.trim_alpha)

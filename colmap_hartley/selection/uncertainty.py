@@ -18,9 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
-from colmap_hartley.selection.observations import observations, residuals
+from colmap_hartley.selection.observations import Observations, residuals
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.refine import intrinsic_covariance
+from colmap_hartley.selection.subsample import subsample_tracks
 
 __all__ = ["CameraSigma", "model_sigmas"]
 
@@ -39,9 +40,9 @@ class CameraSigma:
     trusted: bool = False  # "ok": `focal` within the bound an "ok" before mapping has (set by the caller)
 
 
-def _noise_sigma(rec: pycolmap.Reconstruction, num_intrinsics: int) -> float:
+def _noise_sigma(rec: pycolmap.Reconstruction, obs: Observations, num_intrinsics: int) -> float:
     """sqrt(RSS / dof), points and poses counted as parameters (3 per point, 6 per frame, less the gauge's 7)."""
-    res = residuals(rec, observations(rec))
+    res = residuals(rec, obs)
     ok = np.isfinite(res[:, 0])
     frames = sum(1 for f in rec.frames.values() if f.has_pose)
     dof = 2 * int(ok.sum()) - (3 * rec.num_points3D() + 6 * frames - 7) - num_intrinsics
@@ -64,20 +65,25 @@ def _held_focal_variance(c: np.ndarray, f_rows: list[int], p_rows: list[int], pr
 
 def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num_threads: int,
                  free_principal_points: set[int] = frozenset(), pp_prior: float = 0.0,
-                 model_spread: dict[int, float] | None = None) -> dict[int, CameraSigma]:
+                 model_spread: dict[int, float] | None = None, seed: int = 0) -> dict[int, CameraSigma]:
     """camera_id -> its sigmas in `rec` as it is (no refinement); {} when the covariance fails (a
     degenerate model). `free_principal_points`: the cameras whose principal point the model frees; the
     others are held at the centre, which is `pp_prior` x the larger side off per axis (one std).
     `model_spread`: camera -> |log| of its focal's change between the model selection's two fits
     (every principal point at the centre, every one free), added in quadrature: the covariance
     describes the noise of the chosen model, and which model is right is uncertain too (on the
-    rendered bench the covariance alone covered 62 % of the errors at 2 sigma; docs/reliability.md)."""
+    rendered bench the covariance alone covered 62 % of the errors at 2 sigma; docs/reliability.md).
+    Beyond `options.max_observations` the covariance is that of a random subset of the tracks (`seed`),
+    scaled to the whole model's by each camera's share of its observations."""
     pp_nuisance = rec.num_reg_images() >= options.pp_min_images
-    cov = intrinsic_covariance(rec, principal_point_free=pp_nuisance, options=options, num_threads=num_threads)
+    sub, obs = subsample_tracks(rec, options.max_observations, min_per_image=options.min_observations_per_image,
+                                seed=seed)
+    cov = intrinsic_covariance(sub, principal_point_free=pp_nuisance, options=options, num_threads=num_threads,
+                               share=obs.share(sub))
     if not cov:
         return {}
     n_intr = sum(len(c) for c in cov.values())
-    noise = _noise_sigma(rec, n_intr)
+    noise = _noise_sigma(sub, obs, n_intr)
     out = {}
     for cid, c in cov.items():
         cam = rec.cameras[cid]
