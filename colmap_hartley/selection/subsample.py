@@ -10,6 +10,8 @@ whole model's, which is how `Observations.share` scales the covariances back.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pycolmap
 
@@ -18,42 +20,45 @@ from colmap_hartley.selection.observations import Observations, observations
 __all__ = ["subsample_tracks"]
 
 
-def _top_up(keep: np.ndarray, point_index: np.ndarray, image_ids: np.ndarray, minimum: np.ndarray,
-            images: np.ndarray, rng: np.random.Generator) -> None:
-    """Keep more tracks (in place) for the images whose kept observations are below `minimum`."""
-    for k, iid in enumerate(images):
-        on_image = image_ids == iid
-        have = int(keep[point_index[on_image]].sum())
-        if have >= minimum[k]:  # (an earlier top-up may have filled it)
-            continue
-        candidates = np.unique(point_index[on_image & ~keep[point_index]])
-        keep[rng.permutation(candidates)[:minimum[k] - have]] = True
+def _kept_per_image(rec: pycolmap.Reconstruction, kept: np.ndarray) -> dict[int, int]:
+    counts: dict[int, int] = {}
+    for pid in kept:
+        for el in rec.points3D[int(pid)].track.elements:
+            counts[el.image_id] = counts.get(el.image_id, 0) + 1
+    return counts
 
 
-def subsample_tracks(rec: pycolmap.Reconstruction, max_observations: int, *, min_per_image: int, seed: int,
-                     obs: Observations | None = None) -> tuple[pycolmap.Reconstruction, Observations]:
+def _top_up(rec: pycolmap.Reconstruction, keep: set[int], short: dict[int, int], rng: np.random.Generator) -> None:
+    """Keep more tracks (in place) for the images of `short` (image -> observations missing)."""
+    for iid, missing in sorted(short.items()):
+        seen = np.fromiter((p.point3D_id for p in rec.images[iid].get_observation_points2D()), dtype=np.int64)
+        candidates = np.array([p for p in np.unique(seen) if int(p) not in keep], dtype=np.int64)
+        keep.update(int(p) for p in rng.permutation(candidates)[:missing])
+
+
+def subsample_tracks(rec: pycolmap.Reconstruction, max_observations: int, *, min_per_image: int, seed: int
+                     ) -> tuple[pycolmap.Reconstruction, Observations]:
     """`rec` itself and its observations when it has at most `max_observations` (or the bound is 0);
     otherwise a copy that keeps a random subset of whole tracks holding about `max_observations`, with at
     least `min_per_image` observations in every image that has them (more tracks are drawn for the
     images below), and the copy's observations with `full_counts` set (image -> its observations in
-    `rec`)."""
-    obs = obs if obs is not None else observations(rec)
-    if max_observations <= 0 or len(obs.image_ids) <= max_observations:
-        return rec, obs
+    `rec`). The whole model's observations are never listed (on a model of 200 images, 900 000 of them,
+    that took 2.4 s in Python)."""
+    if max_observations <= 0 or rec.compute_num_observations() <= max_observations:
+        return rec, observations(rec)
     rng = np.random.default_rng(seed)
-    point_ids, point_index, track_len = np.unique(obs.point_ids, return_inverse=True, return_counts=True)
+    point_ids = np.array(sorted(rec.points3D), dtype=np.int64)
+    track_len = np.array([rec.points3D[int(p)].track.length() for p in point_ids])
     order = rng.permutation(len(point_ids))
     taken = np.searchsorted(np.cumsum(track_len[order]), max_observations, side="right")
-    keep = np.zeros(len(point_ids), bool)
-    keep[order[:taken]] = True
-    images, total = np.unique(obs.image_ids, return_counts=True)
-    kept = np.bincount(np.searchsorted(images, obs.image_ids[keep[point_index]]), minlength=len(images))
-    minimum = np.minimum(total, min_per_image)
-    short = kept < minimum
-    _top_up(keep, point_index, obs.image_ids, minimum[short], images[short], rng)
+    keep = {int(p) for p in point_ids[order[:taken]]}
+    full = {int(i): rec.images[i].num_points3D for i in rec.reg_image_ids()}
+    kept = _kept_per_image(rec, np.array(sorted(keep)))
+    short = {i: min(n, min_per_image) - kept.get(i, 0) for i, n in full.items()
+             if kept.get(i, 0) < min(n, min_per_image)}
+    _top_up(rec, keep, short, rng)
     out = pycolmap.Reconstruction(rec)
-    for pid in point_ids[~keep]:
-        out.delete_point3D(int(pid))
-    sel = keep[point_index]
-    return out, Observations(obs.image_ids[sel], obs.point_ids[sel], obs.xy[sel],
-                             full_counts={int(i): int(n) for i, n in zip(images, total)})
+    for pid in point_ids:
+        if int(pid) not in keep:
+            out.delete_point3D(int(pid))
+    return out, dataclasses.replace(observations(out), full_counts={i: n for i, n in full.items() if n})
