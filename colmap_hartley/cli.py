@@ -111,8 +111,9 @@ def _add_common(p: argparse.ArgumentParser, *, demo: bool) -> None:
                           "large (hundreds)")
     if demo:
         opt.add_argument("--mapper", choices=[m.value for m in Mapper],
-                         help="continue with COLMAP's incremental mapper (default) or run its global mapper "
-                              "from our calibration")
+                         help="continue with COLMAP's incremental mapper, or run its global mapper from our "
+                              "calibration; auto (default): global from 200 images of a scene on, where it was "
+                              "faster at equal accuracy (mapping.global_min_images)")
     else:
         opt.add_argument("--mark_priors", action="store_true",
                          help='set has_prior_focal_length = 1 on the cameras whose focal status is "ok", for your '

@@ -69,7 +69,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SIZES = (25, 50, 100, 200, 400)
-METHODS = ("ours", "ours-global", "plain")  # ours-global: ours with COLMAP's global mapper
+# ours: the defaults (mapping.mapper "auto"); ours-global, ours-incremental: that mapper forced
+METHODS = ("ours", "ours-global", "ours-incremental", "plain")
 RESULTS_VERSION = 1
 # The per-pair stages of ours: robust F of the verified pairs ("pairs") and the lens and focal bootstrap
 # over them ("calibrate"); issue 11 wants the per-pair work at most a quarter of the matching time. Both
@@ -335,12 +336,14 @@ def _focal_errors(focals: dict[str, float], truth: dict[str, float]) -> dict:
             "n": len(errs)}
 
 
-def run_ours(scene: Path, work: Path, threads: int, seed: int, marks: StageMarks, mapper: str = "incremental") -> dict:
+def run_ours(scene: Path, work: Path, threads: int, seed: int, marks: StageMarks, mapper: str | None = None) -> dict:
     from colmap_hartley import pipeline
     from colmap_hartley.options import load_options
 
-    options = load_options(None, {"num_threads": threads, "seed": seed, "export": {"render": False},
-                                  "mapping": {"mapper": mapper}})
+    overrides = {"num_threads": threads, "seed": seed, "export": {"render": False}}
+    if mapper:
+        overrides["mapping"] = {"mapper": mapper}
+    options = load_options(None, overrides)
     db = work / "database.db"
     handler = StageLog(marks)
     for name in ("colmap_hartley", "colmap_hartley.pipeline"):
@@ -443,8 +446,7 @@ def child(args) -> None:
     if args.method == "plain":
         res = run_plain(scene, work, args.threads, args.seed, marks)
     else:
-        res = run_ours(scene, work, args.threads, args.seed, marks,
-                       mapper="global" if args.method == "ours-global" else "incremental")
+        res = run_ours(scene, work, args.threads, args.seed, marks, mapper=args.method.partition("-")[2] or None)
     res["base_mb"] = _mb(base)
     res["hwm_reset"] = marks.can_reset
     truth = {n: v["focal"] for n, v in json.loads((scene / "truth.json").read_text())["images"].items()}

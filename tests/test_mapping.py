@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import inspect
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pycolmap
@@ -213,3 +214,44 @@ def test_lock_timeout_comes_from_the_caller(function) -> None:
     """No default: the one default is `InitOptions.lock_timeout`."""
     parameter = inspect.signature(function).parameters["lock_timeout"]
     assert parameter.kind is inspect.Parameter.KEYWORD_ONLY and parameter.default is inspect.Parameter.empty
+
+
+@pytest.mark.parametrize("mapper, images, expect", [
+    ("auto", 199, mapping.Mapper.INCREMENTAL), ("auto", 200, mapping.Mapper.GLOBAL),
+    ("incremental", 500, mapping.Mapper.INCREMENTAL), ("global", 3, mapping.Mapper.GLOBAL)])
+def test_the_mapper_rule(mapper, images, expect) -> None:
+    assert mapping.chosen_mapper(mapping.MappingOptions(mapper=mapping.Mapper(mapper)), images) is expect
+    assert mapping.MappingOptions().mapper is mapping.Mapper.AUTO
+
+
+@pytest.mark.parametrize("mapper", ["auto", "global"])
+def test_auto_maps_incrementally_when_the_global_mapper_gives_no_model(mapper, tmp_path: Path, monkeypatch) -> None:
+    """"auto" falls back to the incremental mapper (from our seed) when the global one gives no model;
+    a global mapper the user asked for reports the failure instead."""
+    calls = []
+
+    class Model:
+        def num_reg_images(self):
+            return 3
+
+        def compute_mean_reprojection_error(self):
+            return 0.5
+
+    def global_mapping(*args, **kwargs):
+        calls.append("global")
+        return {}
+
+    def continue_incremental(*args, **kwargs):
+        calls.append("incremental")
+        return {0: Model()}
+
+    monkeypatch.setattr(mapping, "global_mapping", global_mapping)
+    monkeypatch.setattr(mapping, "continue_incremental", continue_incremental)
+    options = mapping.MappingOptions(mapper=mapping.Mapper(mapper), global_min_images=3)
+    images = {f"{i}.png": SimpleNamespace(camera_id=1, has_prior_focal_length=False) for i in range(3)}
+    result = mapping.run_mapping(tmp_path / "db", tmp_path, tmp_path / "out", object(), images, options,
+                                 num_threads=1, seed=0, lock_timeout=1.0)
+    if mapper == "auto":
+        assert calls == ["global", "incremental"] and result.best is not None
+    else:
+        assert calls == ["global"] and result.best is None

@@ -47,6 +47,7 @@ __all__ = [
     "MappingError",
     "MappingOptions",
     "MappingResult",
+    "chosen_mapper",
     "continue_incremental",
     "global_mapping",
     "incremental_from_scratch",
@@ -63,11 +64,16 @@ class MappingError(RuntimeError):
 class Mapper(StrEnum):
     INCREMENTAL = "incremental"  # COLMAP's incremental mapper, continued from our two-view model
     GLOBAL = "global"  # COLMAP's global mapper (GLOMAP) from our calibration
+    AUTO = "auto"  # global from `global_min_images` images on, incremental below (docs/scaling.md)
 
 
 @dataclass(kw_only=True)
 class MappingOptions:
-    mapper: Mapper = Mapper.INCREMENTAL
+    mapper: Mapper = Mapper.AUTO
+    # "auto": the global mapper from this many images of a scene on. On the rendered demo scene it mapped
+    # 200 views in 0.66x the incremental mapper's time at equal accuracy, and was slower at 25-100 views
+    # (1.78x, 1.51x, 1.17x): docs/scaling.md, "Which mapper".
+    global_min_images: int = 200
     # COLMAP's defaults are 30 and 10; forward-moving phone sequences need the lower values (field.md).
     abs_pose_min_num_inliers: int = 15
     min_model_size: int = 3
@@ -82,7 +88,7 @@ class MappingOptions:
     two_view_max_point_error: float = 4.0
 
     def __post_init__(self):
-        check_fields(self, positive=("abs_pose_min_num_inliers", "min_model_size", "min_tri_angle",
+        check_fields(self, positive=("abs_pose_min_num_inliers", "min_model_size", "min_tri_angle", "global_min_images",
                                      "relaxed_tri_angle", "two_view_max_num_iterations",
                                      "two_view_max_point_error"), fractions=("retry_unregistered",))
 
@@ -276,6 +282,14 @@ def _quality(models: Mapping[int, pycolmap.Reconstruction]) -> tuple:
     return (best.num_reg_images(), -(best.compute_mean_reprojection_error() or 0.0))
 
 
+def chosen_mapper(options: MappingOptions, num_images: int) -> Mapper:
+    """The mapper for a scene of `num_images` images: "auto" picks the global one from
+    `options.global_min_images` on."""
+    if options.mapper is Mapper.AUTO:
+        return Mapper.GLOBAL if num_images >= options.global_min_images else Mapper.INCREMENTAL
+    return options.mapper
+
+
 def run_mapping(db_path: Path, image_dir: Path, output: Path, init_rec: pycolmap.Reconstruction | None,
                 images: Mapping[str, ImageRecord], options: MappingOptions, *, num_threads: int, seed: int,
                 progress: bool = False, lock_timeout: float, restrict: bool = False) -> MappingResult:
@@ -293,10 +307,12 @@ def run_mapping(db_path: Path, image_dir: Path, output: Path, init_rec: pycolmap
     if len(images) == 2:
         write_reconstruction(init_rec, sparse / "0")
         return MappingResult({0: init_rec}, [("two-view model", init_rec.num_reg_images())])
-    if options.mapper is Mapper.GLOBAL:
+    if chosen_mapper(options, len(images)) is Mapper.GLOBAL:
         models = global_mapping(db_path, image_dir, sparse, options, num_threads=num_threads, seed=seed,
                                 image_names=names, lock_timeout=lock_timeout)
-        return MappingResult(models, [("global mapper", _quality(models)[0])])
+        if models or options.mapper is Mapper.GLOBAL:
+            return MappingResult(models, [("global mapper", _quality(models)[0])])
+        logger.warning("COLMAP's global mapper gave no model of the %d images: mapping incrementally", len(images))
     constant = sorted({r.camera_id for r in images.values() if r.has_prior_focal_length})
 
     def attempt(name: str, out: Path, tri_angle: float, own_seed: bool) -> dict:
