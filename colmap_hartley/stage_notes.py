@@ -87,6 +87,8 @@ def note_map(result: MappingResult, num_images: int) -> str:
         text += f", {len(result.models)} models"
     if len(result.attempts) > 1:
         text += f" ({len(result.attempts)} tries)"
+    if result.attempts and result.attempts[0][0] == "global mapper":
+        text += ", COLMAP's global mapper"
     return text
 
 

@@ -255,3 +255,11 @@ def test_auto_maps_incrementally_when_the_global_mapper_gives_no_model(mapper, t
         assert calls == ["global", "incremental"] and result.best is not None
     else:
         assert calls == ["global"] and result.best is None
+
+
+def test_the_map_line_names_the_global_mapper() -> None:
+    from colmap_hartley.stage_notes import note_map
+
+    model = SimpleNamespace(num_reg_images=lambda: 3, num_points3D=lambda: 10)
+    assert note_map(mapping.MappingResult({0: model}, [("global mapper", 3)]), 3).endswith(", COLMAP's global mapper")
+    assert "global" not in note_map(mapping.MappingResult({0: model}, [("seed", 3)]), 3)
