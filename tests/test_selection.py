@@ -530,3 +530,29 @@ def test_the_selection_on_a_subset_of_tracks_frees_the_principal_points_and_retu
         true = pps[cid - 1]
         assert math.hypot(cam.principal_point_x - true[0], cam.principal_point_y - true[1]) < 5
     assert np.all(np.abs(focal_errors(sel.model, focals)) < 0.01)
+
+
+def test_a_wrong_merge_is_split_from_a_subset_of_tracks_and_the_whole_model_gets_the_cameras():
+    from colmap_hartley.selection import stage as stage_module
+
+    focals = [1000.0, 1080.0, 1160.0, 1240.0, 1320.0, 1400.0, 1480.0]
+    rec = synthetic(focals, noise=0.3, n_points=2100)
+    rec = refine(rec, "merged", obs=observations(rec), options=OPTIONS, num_threads=1).rec
+    options = dataclasses.replace(OPTIONS, max_observations=rec.compute_num_observations() // 3)
+    handed = []
+
+    def mapper(model, *args, **kwargs):
+        handed.append((model.num_points3D(), model.num_cameras()))
+        return refine(model, "mapper", obs=observations(model), options=OPTIONS, num_threads=1).rec, \
+            MapperRun(ModelSize(0, 0), ModelSize(0, 0), [], False, 0.0)
+
+    stage_module.mapper_refinement, real = mapper, stage_module.mapper_refinement
+    try:
+        sel = stage_module.select_model(rec, options, num_threads=1, seed=0, write_split=lambda m: m,
+                                        db_path="unused.db")
+    finally:
+        stage_module.mapper_refinement = real
+    assert sel.decisions[0].choice is Choice.SPLIT, sel.decisions[0].why
+    assert handed[0] == (rec.num_points3D(), len(focals))  # the whole model, one camera per image
+    assert sel.model.num_cameras() == len(focals) and sel.model.num_points3D() == rec.num_points3D()
+    assert np.all(np.abs(focal_errors(sel.model, focals)) < 0.01)
