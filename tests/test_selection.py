@@ -556,3 +556,33 @@ def test_a_wrong_merge_is_split_from_a_subset_of_tracks_and_the_whole_model_gets
     assert handed[0] == (rec.num_points3D(), len(focals))  # the whole model, one camera per image
     assert sel.model.num_cameras() == len(focals) and sel.model.num_points3D() == rec.num_points3D()
     assert np.all(np.abs(focal_errors(sel.model, focals)) < 0.01)
+
+
+def test_a_cropped_camera_freed_on_a_subset_of_tracks_brings_its_pose_to_the_whole_model():
+    """One camera cropped 170 px off the centre among eight at the centre (drawn as on the synthetic
+    bench, seed 14): freed on a subset of the tracks, its principal point turns its pose by degrees. With
+    the intrinsics carried alone, the mapper's bundle adjustment ended 6.5 % off for it; with the subset's
+    poses brought into the whole model's frame, every focal is within 0.5 %."""
+    from colmap_hartley.selection import stage as stage_module
+
+    rng = np.random.default_rng(14)
+    n = int(rng.integers(8, 16))
+    focals = list(rng.uniform(800, 1600, n))
+    pps = [(W / 2 + rng.normal(0, 5), H / 2 + rng.normal(0, 5)) for _ in focals]
+    pps[0] = (W / 2 + 140, H / 2 - 90)
+    rec = synthetic(focals, pps=pps, shared=False, noise=float(rng.uniform(0.3, 1.0)),
+                    n_points=int(rng.integers(5000, 9000)), seed=14)
+    rec = refine(rec, "mapper", obs=observations(rec), options=OPTIONS, num_threads=2, covariance=False).rec
+
+    def mapper(model, *args, **kwargs):  # COLMAP's hand-back ends in a global BA, principal points held
+        return refine(model, "mapper", obs=observations(model), options=OPTIONS, num_threads=2,
+                      covariance=False).rec, MapperRun(ModelSize(0, 0), ModelSize(0, 0), [], False, 0.0)
+
+    stage_module.mapper_refinement, real = mapper, stage_module.mapper_refinement
+    try:
+        sel = stage_module.select_model(rec, OPTIONS, num_threads=2, seed=0, write_split=lambda m: m,
+                                        db_path="unused.db")
+    finally:
+        stage_module.mapper_refinement = real
+    assert sel.observations_used < rec.compute_num_observations() and 1 in sel.freed
+    assert np.all(np.abs(focal_errors(sel.model, focals)) < 0.005), focal_errors(sel.model, focals)

@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from enum import StrEnum
 
+import numpy as np
 import pycolmap
 
 from colmap_hartley.selection.camera_sharing import select_cameras
@@ -92,10 +93,26 @@ def _subsample(rec: pycolmap.Reconstruction, options: SelectionOptions, seed: in
 
 
 def _carry(whole: pycolmap.Reconstruction, fitted: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
-    """`whole` (poses, points) with the cameras and the camera of each image that `fitted`, a fit on a
-    subset of its tracks, has."""
-    return reassign_cameras(whole, dict(fitted.cameras.items()),
-                            {int(i): int(im.camera_id) for i, im in fitted.images.items()})
+    """`whole` (its points) with the cameras, the camera of each image and the poses that `fitted`, a fit on
+    a subset of its tracks, has. The poses are brought into `whole`'s frame first (the similarity of the
+    projection centres: the subset's gauge is its own), since poses and intrinsics fit each other: a
+    principal point freed 170 px off the centre turns its image by degrees, and with its old pose a
+    bundle adjustment ended 6.5 % off on the synthetic bench (docs/scaling.md)."""
+    out = reassign_cameras(whole, dict(fitted.cameras.items()),
+                           {int(i): int(im.camera_id) for i, im in fitted.images.items()})
+    ids = [i for i in fitted.reg_image_ids() if i in whole.images and whole.images[i].has_pose]
+    if len(ids) < 3:
+        return out
+    sim = pycolmap.estimate_sim3d(np.array([fitted.images[i].projection_center() for i in ids]),
+                                  np.array([whole.images[i].projection_center() for i in ids]))
+    if sim is None:
+        return out
+    aligned = pycolmap.Reconstruction(fitted)
+    aligned.transform(sim)
+    for fid, frame in aligned.frames.items():
+        if frame.has_pose and fid in out.frames:
+            out.frames[fid].rig_from_world = frame.rig_from_world
+    return out
 
 
 def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num_threads: int, seed: int,
