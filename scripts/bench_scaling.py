@@ -7,7 +7,8 @@ truth.json) is rendered once and cached under --cache (default OUT/scenes/N). On
 each in a fresh child process with a fresh database (under --work, default /tmp), pinned to --threads
 cores when the machine has more:
 
-* ours   `pipeline.init(db, image_path=..., output=..., options=load_options(None, {"num_threads": T,
+* ours   (ours-global, ours-incremental: with that mapper forced, `{"mapping": {"mapper": ...}}`)
+         `pipeline.init(db, image_path=..., output=..., options=load_options(None, {"num_threads": T,
          "seed": S, "export": {"render": False}}), progress=False)`; the wall time of each stage is the
          report's `timings_s`, whatever stages the report holds (read generically); its `cpu_s` is
          kept too (the main process only: not the CPU of a pool's workers).
@@ -43,7 +44,8 @@ Output, in --out (default out/bench_scaling):
   logs/          each child's stdout and stderr
 
 Usage:
-  python scripts/bench_scaling.py [--sizes 25 50 100 200 400] [--methods ours plain] [--repeat 1]
+  python scripts/bench_scaling.py [--sizes 25 50 100 200 400] [--methods ours ours-global ours-incremental plain]
+         [--repeat 1]
          [--threads 2] [--out out/bench_scaling] [--cache OUT/scenes] [--force] [--timeout SECONDS]
   python scripts/bench_scaling.py --summarize      # tables and plot of the results already measured
 """
