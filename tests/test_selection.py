@@ -460,6 +460,22 @@ def test_a_two_view_model_gives_no_ok_focal_after_mapping():
                                                                   if s not in small), (views, sigmas)
 
 
+def _select_handing_back_to(mapper, rec, options, num_threads=1):
+    """`select_model` with COLMAP's hand-back to its mapper replaced by `mapper(model)` (no database)."""
+    from colmap_hartley.selection import stage as stage_module
+
+    stage_module.mapper_refinement, real = mapper, stage_module.mapper_refinement
+    try:
+        return stage_module.select_model(rec, options, num_threads=num_threads, seed=0, write_split=lambda m: m,
+                                         db_path="unused.db")
+    finally:
+        stage_module.mapper_refinement = real
+
+
+def _mapper_run():
+    return MapperRun(ModelSize(0, 0), ModelSize(0, 0), [], False, 0.0)
+
+
 def test_a_subset_of_tracks_keeps_whole_tracks_every_image_and_the_budget():
     from colmap_hartley.selection.subsample import subsample_tracks
 
@@ -503,8 +519,6 @@ def test_the_covariance_of_a_subset_of_tracks_scaled_by_its_share_is_the_whole_m
 def test_the_selection_on_a_subset_of_tracks_frees_the_principal_points_and_returns_the_whole_model():
     """The off-centre principal points of six cameras are freed from a third of the tracks as from all of
     them; the model handed back is the whole one (every point), with focal lengths within 1 %."""
-    from colmap_hartley.selection import stage as stage_module
-
     focals = [1150.0] * 6
     rng = np.random.default_rng(3)
     pps = [(W / 2 + rng.uniform(-120, 120), H / 2 + rng.uniform(-90, 90)) for _ in focals]
@@ -514,14 +528,9 @@ def test_the_selection_on_a_subset_of_tracks_frees_the_principal_points_and_retu
 
     def mapper(model, *args, **kwargs):  # the mapper's hand-back, without a database: the model as given
         seen.append(model.num_points3D())
-        return pycolmap.Reconstruction(model), MapperRun(ModelSize(0, 0), ModelSize(0, 0), [], False, 0.0)
+        return pycolmap.Reconstruction(model), _mapper_run()
 
-    stage_module.mapper_refinement, real = mapper, stage_module.mapper_refinement
-    try:
-        sel = stage_module.select_model(rec, options, num_threads=1, seed=0, write_split=lambda m: m,
-                                        db_path="unused.db")
-    finally:
-        stage_module.mapper_refinement = real
+    sel = _select_handing_back_to(mapper, rec, options, num_threads=1)
     assert sel.observations_used <= options.max_observations + 600 < rec.compute_num_observations()
     assert sel.freed == sorted(rec.cameras), sel.decisions[-1].why
     assert seen == [rec.num_points3D()]  # the whole model goes to the mapper, with the chosen intrinsics
@@ -533,8 +542,6 @@ def test_the_selection_on_a_subset_of_tracks_frees_the_principal_points_and_retu
 
 
 def test_a_wrong_merge_is_split_from_a_subset_of_tracks_and_the_whole_model_gets_the_cameras():
-    from colmap_hartley.selection import stage as stage_module
-
     focals = [1000.0, 1080.0, 1160.0, 1240.0, 1320.0, 1400.0, 1480.0]
     rec = synthetic(focals, noise=0.3, n_points=2100)
     rec = refine(rec, "merged", obs=observations(rec), options=OPTIONS, num_threads=1).rec
@@ -544,14 +551,9 @@ def test_a_wrong_merge_is_split_from_a_subset_of_tracks_and_the_whole_model_gets
     def mapper(model, *args, **kwargs):
         handed.append((model.num_points3D(), model.num_cameras()))
         return refine(model, "mapper", obs=observations(model), options=OPTIONS, num_threads=1).rec, \
-            MapperRun(ModelSize(0, 0), ModelSize(0, 0), [], False, 0.0)
+            _mapper_run()
 
-    stage_module.mapper_refinement, real = mapper, stage_module.mapper_refinement
-    try:
-        sel = stage_module.select_model(rec, options, num_threads=1, seed=0, write_split=lambda m: m,
-                                        db_path="unused.db")
-    finally:
-        stage_module.mapper_refinement = real
+    sel = _select_handing_back_to(mapper, rec, options, num_threads=1)
     assert sel.decisions[0].choice is Choice.SPLIT, sel.decisions[0].why
     assert handed[0] == (rec.num_points3D(), len(focals))  # the whole model, one camera per image
     assert sel.model.num_cameras() == len(focals) and sel.model.num_points3D() == rec.num_points3D()
@@ -563,8 +565,6 @@ def test_a_cropped_camera_freed_on_a_subset_of_tracks_brings_its_pose_to_the_who
     bench, seed 14): freed on a subset of the tracks, its principal point turns its pose by degrees. With
     the intrinsics carried alone, the mapper's bundle adjustment ended 6.5 % off for it; with the subset's
     poses brought into the whole model's frame, every focal is within 0.5 %."""
-    from colmap_hartley.selection import stage as stage_module
-
     rng = np.random.default_rng(14)
     n = int(rng.integers(8, 16))
     focals = list(rng.uniform(800, 1600, n))
@@ -576,13 +576,8 @@ def test_a_cropped_camera_freed_on_a_subset_of_tracks_brings_its_pose_to_the_who
 
     def mapper(model, *args, **kwargs):  # COLMAP's hand-back ends in a global BA, principal points held
         return refine(model, "mapper", obs=observations(model), options=OPTIONS, num_threads=2,
-                      covariance=False).rec, MapperRun(ModelSize(0, 0), ModelSize(0, 0), [], False, 0.0)
+                      covariance=False).rec, _mapper_run()
 
-    stage_module.mapper_refinement, real = mapper, stage_module.mapper_refinement
-    try:
-        sel = stage_module.select_model(rec, OPTIONS, num_threads=2, seed=0, write_split=lambda m: m,
-                                        db_path="unused.db")
-    finally:
-        stage_module.mapper_refinement = real
+    sel = _select_handing_back_to(mapper, rec, OPTIONS, num_threads=2)
     assert sel.observations_used < rec.compute_num_observations() and 1 in sel.freed
     assert np.all(np.abs(focal_errors(sel.model, focals)) < 0.005), focal_errors(sel.model, focals)
