@@ -1,8 +1,9 @@
 """A random subset of a model's tracks, so that the selection's bundle adjustments and covariances cost
-what a few thousand observations per camera cost, whatever the size of the model.
+what tens of thousands of observations cost, whatever the number of points (not of images: every pose
+stays; docs/scaling.md).
 
 The intrinsics' statistics need thousands of observations, not millions: a model of 50 images has 200 000
-(docs/scaling.md, "A selection whose cost is bounded"). Whole tracks are kept or dropped, so that every
+(docs/scaling.md, "The selection on a subset of tracks"). Whole tracks are kept or dropped, so that every
 kept point keeps all its views and the subset is a model of its own; the information a random subset
 of tracks carries about a camera is, in expectation, its share of the camera's observations times the
 whole model's, which is how `Observations.share` scales the covariances back.
