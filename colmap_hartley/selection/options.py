@@ -57,7 +57,7 @@ class SelectionOptions:
     trim_alpha: float = 1e-3
     # The tests and the sigmas after mapping use a random subset of whole tracks holding about this
     # many observations (0: all), at least `min_observations_per_image` in every image that has them:
-    # their cost is then bounded whatever the model's size (docs/scaling.md).
+    # their cost then no longer grows with the points (it still does with the images: docs/scaling.md).
     max_observations: int = 30_000
     min_observations_per_image: int = 100
 
