@@ -24,11 +24,11 @@ from colmap_hartley.selection.camera_sharing import select_cameras
 from colmap_hartley.selection.cameras import reassign_cameras
 from colmap_hartley.selection.decisions import Choice, Decision, DecisionKind
 from colmap_hartley.selection.mapper import MapperRun, mapper_refinement
-from colmap_hartley.selection.observations import Observations, TrimStats, observations, trim_outliers
+from colmap_hartley.selection.observations import TrimStats, observations, trim_outliers
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.principal_points import select_principal_points
 from colmap_hartley.selection.refine import refine
-from colmap_hartley.selection.subsample import subsample_tracks
+from colmap_hartley.selection.subsample import subsample_for_selection
 from colmap_hartley.serialize import jsonable
 
 logger = logging.getLogger(__name__)
@@ -86,12 +86,6 @@ class Selection:
                 "seconds": round(self.seconds, 3)}
 
 
-def _subsample(rec: pycolmap.Reconstruction, options: SelectionOptions, seed: int
-               ) -> tuple[pycolmap.Reconstruction, Observations]:
-    return subsample_tracks(rec, options.max_observations, min_per_image=options.min_observations_per_image,
-                            seed=seed)
-
-
 def _carry(whole: pycolmap.Reconstruction, fitted: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
     """`whole` (its points) with the cameras, the camera of each image and the poses that `fitted`, a fit on
     a subset of its tracks, has. The poses are brought into `whole`'s frame first (the similarity of the
@@ -129,7 +123,7 @@ def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
     register."""
     t0 = time.perf_counter()
     image_names = list(image_names)
-    sub, obs = _subsample(rec, options, seed)
+    sub, obs = subsample_for_selection(rec, options, seed)
     fit, decisions = select_cameras(sub, options, num_threads=num_threads, obs=obs)
     out = Selection(rec if obs.subsampled else fit.rec, list(decisions), observations_used=len(obs.image_ids))
     if any(d.choice is Choice.SPLIT for d in decisions):
@@ -137,7 +131,7 @@ def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
         rec, run = mapper_refinement(write_split(chosen), db_path, refine_principal_point=False,
                                      num_threads=num_threads, seed=seed, image_names=image_names)
         out.mapper.append(Staged(SelectionStage.CAMERAS_SPLIT, run))
-        sub, obs = _subsample(rec, options, seed)
+        sub, obs = subsample_for_selection(rec, options, seed)
         out.observations_used = len(obs.image_ids)
         fit = refine(sub, "pp at centre", obs=obs, options=options, num_threads=num_threads)
     fit, dpp = select_principal_points(fit, options, num_threads=num_threads, obs=obs)

@@ -17,8 +17,9 @@ import numpy as np
 import pycolmap
 
 from colmap_hartley.selection.observations import Observations, observations
+from colmap_hartley.selection.options import SelectionOptions
 
-__all__ = ["subsample_tracks"]
+__all__ = ["subsample_for_selection", "subsample_tracks"]
 
 
 def _kept_per_image(rec: pycolmap.Reconstruction, kept: np.ndarray) -> dict[int, int]:
@@ -63,3 +64,10 @@ def subsample_tracks(rec: pycolmap.Reconstruction, max_observations: int, *, min
         if int(pid) not in keep:
             out.delete_point3D(int(pid))
     return out, dataclasses.replace(observations(out), full_counts={i: n for i, n in full.items() if n})
+
+
+def subsample_for_selection(rec: pycolmap.Reconstruction, options: SelectionOptions, seed: int
+                            ) -> tuple[pycolmap.Reconstruction, Observations]:
+    """`subsample_tracks` with the selection's bounds (`max_observations`, `min_observations_per_image`)."""
+    return subsample_tracks(rec, options.max_observations, min_per_image=options.min_observations_per_image,
+                            seed=seed)

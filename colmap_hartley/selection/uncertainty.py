@@ -21,7 +21,7 @@ import pycolmap
 from colmap_hartley.selection.observations import Observations, residuals
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.refine import intrinsic_covariance
-from colmap_hartley.selection.subsample import subsample_tracks
+from colmap_hartley.selection.subsample import subsample_for_selection
 
 __all__ = ["CameraSigma", "model_sigmas"]
 
@@ -76,8 +76,7 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
     Beyond `options.max_observations` the covariance is that of a random subset of the tracks (`seed`),
     scaled to the whole model's by each camera's share of its observations."""
     pp_nuisance = rec.num_reg_images() >= options.pp_min_images
-    sub, obs = subsample_tracks(rec, options.max_observations, min_per_image=options.min_observations_per_image,
-                                seed=seed)
+    sub, obs = subsample_for_selection(rec, options, seed)
     cov = intrinsic_covariance(sub, principal_point_free=pp_nuisance, options=options, num_threads=num_threads,
                                share=obs.share(sub))
     if not cov:
