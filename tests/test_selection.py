@@ -499,6 +499,19 @@ def test_a_subset_of_tracks_keeps_whole_tracks_every_image_and_the_budget():
     assert np.array_equal(other.point_ids, obs.point_ids)  # seeded
 
 
+def test_topping_up_the_images_counts_what_each_drawn_track_gives_the_others():
+    """Tracks seen by every one of 40 views: the tracks drawn for the first short image fill every other one,
+    so the subset stays near the budget (counted once at the start, every image drew its own: all 160 000)."""
+    from colmap_hartley.selection.subsample import subsample_tracks
+
+    rec = synthetic([1200.0] * 40, noise=0.3, n_points=4000)
+    budget = 2000  # about 50 tracks of 40 views: 50 observations per image, 100 asked
+    sub, obs = subsample_tracks(rec, budget, min_per_image=100, seed=3)
+    kept = dict(zip(*np.unique(obs.image_ids, return_counts=True)))
+    assert all(kept[i] >= 100 for i in obs.full_counts), kept
+    assert len(obs.image_ids) <= 2.5 * budget, (len(obs.image_ids), rec.compute_num_observations())
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_covariance_of_a_subset_of_tracks_scaled_by_its_share_is_the_whole_models(seed):
     """Independent of the scaling: the whole model's own covariance. A quarter of the tracks, scaled by each

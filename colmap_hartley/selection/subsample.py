@@ -30,12 +30,22 @@ def _kept_per_image(rec: pycolmap.Reconstruction, kept: np.ndarray) -> dict[int,
     return counts
 
 
-def _top_up(rec: pycolmap.Reconstruction, keep: set[int], short: dict[int, int], rng: np.random.Generator) -> None:
-    """Keep more tracks (in place) for the images of `short` (image -> observations missing)."""
-    for iid, missing in sorted(short.items()):
+def _top_up(rec: pycolmap.Reconstruction, keep: set[int], kept: dict[int, int], wanted: dict[int, int],
+            rng: np.random.Generator) -> None:
+    """Keep more tracks (in place) until every image of `wanted` (image -> observations it should have) has
+    them, counting as it goes (`kept`: image -> observations kept): a track drawn for one image fills its
+    other views too (drawn against the shortfall counted once at the start, tracks 30 views long made a
+    subset of 30 000 observations 353 000 on a synthetic model of 400 images)."""
+    for iid, n in sorted(wanted.items()):
+        missing = n - kept.get(iid, 0)
+        if missing <= 0:
+            continue
         seen = np.fromiter((p.point3D_id for p in rec.images[iid].get_observation_points2D()), dtype=np.int64)
         candidates = np.array([p for p in np.unique(seen) if int(p) not in keep], dtype=np.int64)
-        keep.update(int(p) for p in rng.permutation(candidates)[:missing])
+        for pid in rng.permutation(candidates)[:missing]:
+            keep.add(int(pid))
+            for el in rec.points3D[int(pid)].track.elements:
+                kept[el.image_id] = kept.get(el.image_id, 0) + 1
 
 
 def subsample_tracks(rec: pycolmap.Reconstruction, max_observations: int, *, min_per_image: int, seed: int
@@ -56,9 +66,7 @@ def subsample_tracks(rec: pycolmap.Reconstruction, max_observations: int, *, min
     keep = {int(p) for p in point_ids[order[:taken]]}
     full = {int(i): rec.images[i].num_points3D for i in rec.reg_image_ids()}
     kept = _kept_per_image(rec, np.array(sorted(keep)))
-    short = {i: min(n, min_per_image) - kept.get(i, 0) for i, n in full.items()
-             if kept.get(i, 0) < min(n, min_per_image)}
-    _top_up(rec, keep, short, rng)
+    _top_up(rec, keep, kept, {i: min(n, min_per_image) for i, n in full.items()}, rng)
     out = pycolmap.Reconstruction(rec)
     for pid in point_ids:
         if int(pid) not in keep:
