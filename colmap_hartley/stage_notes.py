@@ -95,6 +95,8 @@ def note_map(result: MappingResult, num_images: int) -> str:
 def note_select(selection: Selection | None) -> str:
     if selection is None:
         return "not run"
+    if selection.skipped:
+        return "skipped: " + selection.skipped
     return "; ".join(str(d.choice.value) for d in selection.decisions) or "nothing to decide"
 
 

@@ -476,6 +476,20 @@ def _mapper_run():
     return MapperRun(ModelSize(0, 0), ModelSize(0, 0), [], False, 0.0)
 
 
+def test_a_model_whose_points_lie_behind_its_cameras_is_left_as_it_is_and_says_why():
+    """Every camera moved to the far side of the origin, looking the same way: no residual is finite, and no
+    fit of it can be tested (the F-test on NaN residuals once compared sums of nothing)."""
+    rec = synthetic([1000.0, 1100.0, 1200.0, 1300.0], shared=False, n_points=300)
+    for frame in rec.frames.values():
+        pose = frame.rig_from_world
+        frame.rig_from_world = pycolmap.Rigid3d(pose.rotation, -np.asarray(pose.translation))
+    before = {c: list(cam.params) for c, cam in rec.cameras.items()}
+    sel = _select_handing_back_to(lambda *a, **k: pytest.fail("handed back"), rec, OPTIONS)
+    assert sel.decisions == [] and "behind their cameras" in sel.skipped and sel.model is rec
+    assert {c: list(cam.params) for c, cam in sel.model.cameras.items()} == before
+    assert sel.to_json()["skipped"] == sel.skipped
+
+
 def test_a_subset_of_tracks_keeps_whole_tracks_every_image_and_the_budget():
     from colmap_hartley.selection.subsample import subsample_tracks
 

@@ -55,6 +55,8 @@ class SelectionOptions:
     # real residuals is far heavier and pulls the principal points. Models that keep the centre are
     # not trimmed (their misfit is the model's). 0: no trim.
     trim_alpha: float = 1e-3
+    # A refinement that leaves more than this share of the observations behind their cameras failed.
+    max_behind: float = 0.01
     # The tests and the sigmas after mapping use a random subset of whole tracks holding about this
     # many observations (0: all), at least `min_observations_per_image` in every image that has them:
     # their cost then no longer grows with the points (it still does with the images: docs/scaling.md).
@@ -66,5 +68,5 @@ class SelectionOptions:
                                      "max_alternations", "alternation_tolerance", "pp_min_images"),
                      non_negative=("pp_min_observations", "trim_alpha", "max_observations",
                                    "min_observations_per_image"),
-                     fractions=("split_min_focal_change", "pp_min_shift", "pp_max_sigma", "pp_max_focal_sigma",
-                                "pp_min_border"))
+                     fractions=("max_behind", "split_min_focal_change", "pp_min_shift", "pp_max_sigma",
+                                "pp_max_focal_sigma", "pp_min_border"))

@@ -167,6 +167,8 @@ def refine(rec: pycolmap.Reconstruction, label: str, *, obs: Observations, optio
     seconds = time.perf_counter() - t0
     rec.update_point_3d_errors()
     res = residuals(rec, obs)
+    # a fit that put points behind their cameras is not a fit of these observations (seen on synthetic models)
+    usable = usable and np.isnan(res[:, 0]).sum() <= options.max_behind * len(res)
     n_intr, sig = _intrinsics(rec, pp_set, cov, options.refine_extra_params, obs.share(rec))
     n_frames = sum(1 for f in rec.frames.values() if f.has_pose)
     n_struct = 3 * rec.num_points3D() + 6 * n_frames - 7

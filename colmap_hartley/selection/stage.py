@@ -24,7 +24,7 @@ from colmap_hartley.selection.camera_sharing import select_cameras
 from colmap_hartley.selection.cameras import reassign_cameras
 from colmap_hartley.selection.decisions import Choice, Decision, DecisionKind
 from colmap_hartley.selection.mapper import MapperRun, mapper_refinement
-from colmap_hartley.selection.observations import TrimStats, observations, trim_outliers
+from colmap_hartley.selection.observations import TrimStats, observations, residuals, trim_outliers
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.principal_points import select_principal_points
 from colmap_hartley.selection.refine import refine
@@ -64,6 +64,7 @@ class Selection:
     trimmed: list[Staged] = field(default_factory=list)  # what `trim_outliers` took out, and where
     seconds: float = 0.0
     observations_used: int = 0  # by the tests: all the model's, or a subset of its tracks
+    skipped: str = ""  # why no decision was tried ("": tried)
 
     @property
     def freed(self) -> list[int]:
@@ -83,7 +84,7 @@ class Selection:
     def to_json(self) -> dict:
         return {"decisions": [d.to_json() for d in self.decisions], "mapper": jsonable(self.mapper),
                 "outliers_removed": jsonable(self.trimmed), "observations_used": self.observations_used,
-                "seconds": round(self.seconds, 3)}
+                **({"skipped": self.skipped} if self.skipped else {}), "seconds": round(self.seconds, 3)}
 
 
 def _carry(whole: pycolmap.Reconstruction, fitted: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
@@ -124,6 +125,12 @@ def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
     t0 = time.perf_counter()
     image_names = list(image_names)
     sub, obs = subsample_for_selection(rec, options, seed)
+    behind = int(np.isnan(residuals(sub, obs)[:, 0]).sum())
+    if behind > len(obs.image_ids) // 2:  # no fit of it is a least-squares fit of these observations
+        why = f"{behind} of {len(obs.image_ids)} observations lie behind their cameras: the model is left as it is"
+        logger.warning("model selection skipped: %s", why)
+        return Selection(rec, [], observations_used=len(obs.image_ids), skipped=why,
+                         seconds=time.perf_counter() - t0)
     fit, decisions = select_cameras(sub, options, num_threads=num_threads, obs=obs)
     out = Selection(rec if obs.subsampled else fit.rec, list(decisions), observations_used=len(obs.image_ids))
     if any(d.choice is Choice.SPLIT for d in decisions):
