@@ -23,7 +23,7 @@ from colmap_hartley.parallel import PairMap
 from colmap_hartley.prepare import InitError
 from colmap_hartley.selection import stage as model_selection
 from colmap_hartley.selection.cameras import reassign_cameras
-from colmap_hartley.selection.uncertainty import CameraSigma, model_sigmas
+from colmap_hartley.selection.uncertainty import CameraSigma, model_sigmas, pp_priors
 from colmap_hartley.timing import progress_bar
 
 logger = logging.getLogger("colmap_hartley.pipeline")
@@ -239,7 +239,7 @@ def final_sigmas(result: mapping.MappingResult, chosen: model_selection.Selectio
         return {}
     freed = set(chosen.freed) if chosen is not None else set()
     sigmas = model_sigmas(best, options.selection, num_threads=options.num_threads, free_principal_points=freed,
-                          pp_prior=options.calibration.principal_point_sigma,
+                          pp_prior=pp_priors(best, options.calibration),
                           model_spread=chosen.focal_spread() if chosen is not None else None, seed=options.seed)
     bound = options.calibration.max_claim_sigma  # the same promise as "ok" before mapping
     # Two views hold the principal points fixed (they cannot separate them from the pose), so the sigma

@@ -432,14 +432,37 @@ def test_the_sigma_after_mapping_covers_a_principal_point_held_at_a_wrong_centre
     assert not d.freed
     err = np.abs(np.log1p(focal_errors(fit.rec, focals)))
     spread = Selection(fit.rec, [d]).focal_spread()
-    alone = model_sigmas(fit.rec, blocked, num_threads=1, pp_prior=0.01)
-    with_spread = model_sigmas(fit.rec, blocked, num_threads=1, pp_prior=0.01, model_spread=spread)
+    prior = {c: (0.01 * W, 0.01 * W) for c in fit.rec.cameras}
+    alone = model_sigmas(fit.rec, blocked, num_threads=1, pp_prior=prior)
+    with_spread = model_sigmas(fit.rec, blocked, num_threads=1, pp_prior=prior, model_spread=spread)
     cams = [fit.rec.images[i + 1].camera_id for i in range(len(focals))]
     s_alone = np.array([alone[c].focal for c in cams])
     s_with = np.array([with_spread[c].focal for c in cams])
     assert np.mean(err <= 2 * s_alone) < 0.5, (err, s_alone)  # the covariance alone misses most
     assert np.all(err <= 2 * s_with), (err, s_with)
     assert np.allclose(s_with, np.hypot(s_alone, [spread[c] for c in cams]))
+
+
+def test_a_photo_of_a_cropped_size_held_at_its_centre_is_not_ok_after_mapping():
+    """A photo cropped 140 px off its centre, held there by the model: its focal is 8.7 % off. With a camera's size
+    its sigma (1 % prior) says 0.7 % and "ok"; with the size a crop leaves (no camera writes 1000 x 701) the
+    crop's prior, as before mapping, makes it 8 % and not "ok", the error within 2 sigma."""
+    from types import SimpleNamespace
+
+    from colmap_hartley import stages
+    from colmap_hartley.options import load_options
+
+    options = load_options(None, {})
+    focals = [1150.0, 1000.0, 1250.0, 1100.0, 1200.0]
+    rec = synthetic(focals, pps=[(W / 2 + 120, H / 2 - 70)] + [(W / 2, H / 2)] * 4, shared=False, noise=0.3, seed=0)
+    rec = refine(rec, "held", obs=observations(rec), options=OPTIONS, num_threads=1, covariance=False).rec
+    err = abs(math.log1p(focal_errors(rec, focals)[0]))
+    assert err > 0.05
+    native = stages.final_sigmas(SimpleNamespace(best=rec), None, options)[1]
+    assert native.trusted and err > 2 * native.focal  # what the size's prior mends
+    rec.cameras[1].width, rec.cameras[1].height = 1000, 701
+    cropped = stages.final_sigmas(SimpleNamespace(best=rec), None, options)[1]
+    assert not cropped.trusted and err <= 2 * cropped.focal, (err, cropped.focal)
 
 
 def test_a_two_view_model_gives_no_ok_focal_after_mapping():

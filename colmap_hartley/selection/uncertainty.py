@@ -6,6 +6,8 @@ The principal point is a variable of the covariance problem for every camera of 
 images. Where the model frees it, the focal sigma is the marginal one; where it holds it at the centre (a
 real camera's is not exactly there), the model's focal is the one that fits the centre, so its sigma is
 the conditional one plus the principal-point prior carried by the regression of the focal on the point.
+That prior is the one the image size gives before mapping (`calibrate.principal`): a camera's size, 1 % of
+its larger side; a size no camera writes, a crop's (14 % of each side at the defaults).
 Two views cannot separate a principal point from the relative pose, so theirs is held fixed. Coverage on
 the shared sets: docs/reliability.md.
 """
@@ -18,12 +20,14 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
+from colmap_hartley.calibrate.calibration_options import CalibrationOptions
+from colmap_hartley.calibrate.principal import principal_point_priors
 from colmap_hartley.selection.observations import Observations, residuals
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.refine import intrinsic_covariance
 from colmap_hartley.selection.subsample import subsample_for_selection
 
-__all__ = ["CameraSigma", "model_sigmas"]
+__all__ = ["CameraSigma", "model_sigmas", "pp_priors"]
 
 
 @dataclass(frozen=True)
@@ -49,10 +53,26 @@ def _noise_sigma(rec: pycolmap.Reconstruction, obs: Observations, num_intrinsics
     return math.sqrt(float(np.sum(res[ok] ** 2)) / max(dof, 1))
 
 
-def _held_focal_variance(c: np.ndarray, f_rows: list[int], p_rows: list[int], prior_var: float) -> float:
+def pp_priors(rec: pycolmap.Reconstruction, options: CalibrationOptions) -> dict[int, tuple[float, float]]:
+    """camera_id -> the std (px, per axis) of its true principal point about the image centre, from the sizes of
+    the model's images as before mapping (`principal_point_priors`; the widest of a camera's images)."""
+    sizes = {im.name: (im.camera.width, im.camera.height) for im in rec.images.values() if im.has_pose}
+    centres = {n: (w / 2, h / 2) for n, (w, h) in sizes.items()}
+    priors = principal_point_priors(sizes, centres, options.principal_point_sigma, options.principal_point,
+                                    options.crop_min_keep)
+    out: dict[int, tuple[float, float]] = {}
+    for im in rec.images.values():
+        if im.name in priors:
+            sx, sy = priors[im.name].sigma_px
+            old = out.get(int(im.camera_id), (0.0, 0.0))
+            out[int(im.camera_id)] = (max(old[0], sx), max(old[1], sy))
+    return out
+
+
+def _held_focal_variance(c: np.ndarray, f_rows: list[int], p_rows: list[int], prior_var: np.ndarray) -> float:
     """Var of log f (times f^2) for a focal estimated with the principal point held at the centre: the
-    conditional variance given the principal point, plus the prior's variance (the true point's distance
-    from the centre) carried by the regression of f on the point (g = C_fp C_pp^-1)."""
+    conditional variance given the principal point, plus the prior's variance per axis (the true point's
+    distance from the centre) carried by the regression of f on the point (g = C_fp C_pp^-1)."""
     f_var = float(np.mean([c[r, r] for r in f_rows]))
     C_fp = np.mean(c[np.ix_(f_rows, p_rows)], axis=0)
     C_pp = c[np.ix_(p_rows, p_rows)]
@@ -60,15 +80,16 @@ def _held_focal_variance(c: np.ndarray, f_rows: list[int], p_rows: list[int], pr
         g = np.linalg.solve(C_pp, C_fp)
     except np.linalg.LinAlgError:
         return f_var
-    return max(f_var - float(g @ C_fp), 0.0) + prior_var * float(g @ g)
+    return max(f_var - float(g @ C_fp), 0.0) + float(np.sum(prior_var * g ** 2))
 
 
 def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num_threads: int,
-                 free_principal_points: set[int] = frozenset(), pp_prior: float = 0.0,
+                 free_principal_points: set[int] = frozenset(),
+                 pp_prior: dict[int, tuple[float, float]] | None = None,
                  model_spread: dict[int, float] | None = None, seed: int = 0) -> dict[int, CameraSigma]:
     """camera_id -> its sigmas in `rec` as it is (no refinement); {} when the covariance fails (a
     degenerate model). `free_principal_points`: the cameras whose principal point the model frees; the
-    others are held at the centre, which is `pp_prior` x the larger side off per axis (one std).
+    others are held at the centre, which is `pp_prior[camera]` px off per axis (one std; `pp_priors`).
     `model_spread`: camera -> |log| of its focal's change between the model selection's two fits
     (every principal point at the centre, every one free), added in quadrature: the covariance
     describes the noise of the chosen model, and which model is right is uncertain too (on the
@@ -99,11 +120,11 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
             rows = [idx.index(i) for i in cam.principal_point_idxs()]
             if cid in free_principal_points:
                 pp = tuple(noise * math.sqrt(max(float(c[r, r]), 0.0)) for r in rows)
-            elif pp_prior > 0:
+            elif (pp_prior or {}).get(int(cid)):
                 # held at the centre: the model's focal is the one that fits that point, not the best one
-                prior_var = (pp_prior * max(cam.width, cam.height) / noise) ** 2
+                prior_var = (np.asarray(pp_prior[int(cid)], float) / noise) ** 2
                 f_var = _held_focal_variance(c, f_rows, rows, prior_var)
-                conditional = _held_focal_variance(c, f_rows, rows, 0.0)
+                conditional = _held_focal_variance(c, f_rows, rows, np.zeros(2))
         rel = noise / focal
         spread = (model_spread or {}).get(int(cid), 0.0)
         out[int(cid)] = CameraSigma(int(cid), math.hypot(rel * math.sqrt(f_var), spread), pp, noise,
