@@ -100,13 +100,17 @@ def _evidence(cam: pycolmap.Camera, sig: np.ndarray | None, sigma_px: float, ima
 def _blockers(e: _Evidence, model_ok: bool, options: SelectionOptions) -> list[str]:
     """What keeps this camera's principal point at the centre in any case."""
     out = []
+    singular = model_ok and not (np.all(np.isfinite(e.sigma)) and np.isfinite(e.focal_sigma))
     if not model_ok:  # (no standard errors computed then)
         out.append("freeing the principal points does not improve the model (F-test / BIC)")
-    elif not np.all(np.isfinite(e.sigma)) or np.max(e.sigma) > options.pp_max_sigma * e.side:
-        out.append(f"not determined (std {np.nanmax(e.sigma):.1f} px > {options.pp_max_sigma * e.side:.1f} px)")
+    elif singular:
+        # COLMAP's LDL^T met a negative pivot (its covariance clamps it to an infinite variance): unknown, not wide
+        out.append("no standard error: COLMAP's covariance of the free fit failed or is numerically singular here")
+    elif np.max(e.sigma) > options.pp_max_sigma * e.side:
+        out.append(f"not determined (std {np.max(e.sigma):.1f} px > {options.pp_max_sigma * e.side:.1f} px)")
     if e.border < options.pp_min_border:
         out.append("the estimate leaves the image")
-    if model_ok and (not np.isfinite(e.focal_sigma) or e.focal_sigma > options.pp_max_focal_sigma):
+    if model_ok and not singular and e.focal_sigma > options.pp_max_focal_sigma:
         out.append(f"the focal length is not determined to {options.pp_max_focal_sigma:.0%} "
                    f"(std {e.focal_sigma:.1%}): too weak a perspective to trust a principal point")
     return out
