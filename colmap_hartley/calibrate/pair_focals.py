@@ -106,10 +106,7 @@ class _Spread:
 def _bootstrap_fundamentals(x1: np.ndarray, x2: np.ndarray, samples: int, rng) -> np.ndarray:
     """Linear 8-point F (normalised, rank 2) of `samples` resamples with replacement: [B, 3, 3]."""
     n = len(x1)
-    # n draws with replacement per resample, counted: the multinomial counts, 10-24x faster than
-    # rng.multinomial (a binomial per inlier; two thirds of the bootstrap's time at 400 images)
-    flat = (rng.integers(0, n, size=(samples, n)) + n * np.arange(samples)[:, None]).ravel()
-    counts = np.bincount(flat, minlength=samples * n).reshape(samples, n).astype(float)  # [B, n]
+    counts = rng.multinomial(n, np.full(n, 1.0 / n), size=samples).astype(float)  # [B, n]
     return geometry.eight_point(x1, x2, weights=counts)
 
 
