@@ -56,16 +56,14 @@ def _noise_sigma(rec: pycolmap.Reconstruction, obs: Observations, num_intrinsics
 def pp_priors(rec: pycolmap.Reconstruction, options: CalibrationOptions) -> dict[int, tuple[float, float]]:
     """camera_id -> the std (px, per axis) of its true principal point about the image centre, from the sizes of
     the model's images as before mapping (`principal_point_priors`; the widest of a camera's images)."""
-    sizes = {im.name: (im.camera.width, im.camera.height) for im in rec.images.values() if im.has_pose}
-    centres = {n: (w / 2, h / 2) for n, (w, h) in sizes.items()}
-    priors = principal_point_priors(sizes, centres, options.principal_point_sigma, options.principal_point,
-                                    options.crop_min_keep)
+    registered = [im for im in rec.images.values() if im.has_pose]
+    sizes = {im.name: (im.camera.width, im.camera.height) for im in registered}
+    priors = principal_point_priors(sizes, {n: (w / 2, h / 2) for n, (w, h) in sizes.items()},
+                                    options.principal_point_sigma, options.principal_point, options.crop_min_keep)
     out: dict[int, tuple[float, float]] = {}
-    for im in rec.images.values():
-        if im.name in priors:
-            sx, sy = priors[im.name].sigma_px
-            old = out.get(int(im.camera_id), (0.0, 0.0))
-            out[int(im.camera_id)] = (max(old[0], sx), max(old[1], sy))
+    for im in registered:
+        (sx, sy), (ox, oy) = priors[im.name].sigma_px, out.get(int(im.camera_id), (0.0, 0.0))
+        out[int(im.camera_id)] = (max(ox, sx), max(oy, sy))
     return out
 
 
