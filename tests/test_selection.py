@@ -538,7 +538,7 @@ def test_a_subset_of_tracks_keeps_whole_tracks_every_image_and_the_budget():
 
 def test_topping_up_the_images_counts_what_each_drawn_track_gives_the_others():
     """Tracks seen by every one of 40 views: the tracks drawn for the first short image fill every other one,
-    so the subset stays near the budget (counted once at the start, every image drew its own: all 160 000)."""
+    so the subset stays near the budget (counted once at the start, every image drew its own: 81 775 of 160 000)."""
     from colmap_hartley.selection.subsample import subsample_tracks
 
     rec = synthetic([1200.0] * 40, noise=0.3, n_points=4000)
