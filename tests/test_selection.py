@@ -40,13 +40,14 @@ def _look_at(centre, target, rng, jitter_deg=3.0):
 
 
 def synthetic(focals, *, pps=None, shared=True, noise=0.3, n_points=700, seed=0, k=0.0, model_focal=None,
-              outliers=0.0, outlier_px=(1.5, 4.0), outlier_set=None):
+              outliers=0.0, outlier_px=(1.5, 4.0), outlier_set=None, smooth_px=0.0):
     """A model of len(focals) views of a box of points; observations = exact projections + noise.
     `shared`: the model gives all images ONE camera (started at `model_focal`, default the median);
     otherwise one camera each at its true focal. Principal points: `pps` (true) but every model
     camera starts at the image centre. A fraction `outliers` of the observations is moved by
     `outlier_px` (uniform range) in a random direction; their (image_id, point2D index) go into
-    `outlier_set` when given."""
+    `outlier_set` when given. `smooth_px`: every image's observations also move by a smooth field of
+    the scene point (amplitude `smooth_px` px, its own per image): errors that neighbouring points share."""
     rng = np.random.default_rng(seed)
     n = len(focals)
     pps = pps if pps is not None else [(W / 2, H / 2)] * n
@@ -72,6 +73,9 @@ def synthetic(focals, *, pps=None, shared=True, noise=0.3, n_points=700, seed=0,
         Xc = X @ R.T + t
         uv = np.asarray(cam.img_from_cam(Xc, check_cheirality=False))
         uv += rng.normal(0, noise, uv.shape)
+        if smooth_px:
+            freq, phase = rng.normal(0, 1.0, (2, 3)), rng.uniform(0, 2 * math.pi, 2)
+            uv += smooth_px * np.sin(X @ freq.T + phase)
         bad = rng.random(len(uv)) < outliers
         phi = rng.uniform(0, 2 * math.pi, len(uv))
         uv += (bad * rng.uniform(*outlier_px, len(uv)))[:, None] * np.stack([np.cos(phi), np.sin(phi)], 1)
@@ -425,7 +429,8 @@ def test_the_sigma_after_mapping_covers_a_principal_point_held_at_a_wrong_centre
     rng = np.random.default_rng(7)
     pps = [(W / 2 + rng.choice([-1, 1]) * rng.uniform(80, 150), H / 2 + rng.uniform(-60, 60)) for _ in focals]
     rec = synthetic(focals, pps=pps, shared=False, noise=0.3)
-    blocked = dataclasses.replace(OPTIONS, pp_max_focal_sigma=1e-6)  # no camera passes: all stay at the centre
+    # no camera passes: all stay at the centre; the covariance and the spread alone (no jackknife)
+    blocked = dataclasses.replace(OPTIONS, pp_max_focal_sigma=1e-6, jackknife_blocks=0)
     obs = observations(rec)
     fixed = refine(rec, "fixed", obs=obs, options=blocked, num_threads=1)
     fit, d = select_principal_points(fixed, blocked, num_threads=1, obs=obs)
@@ -445,21 +450,24 @@ def test_the_sigma_after_mapping_covers_a_principal_point_held_at_a_wrong_centre
 
 def test_a_photo_of_a_cropped_size_held_at_its_centre_is_not_ok_after_mapping():
     """A photo cropped 140 px off its centre, held there by the model: its focal is 8.7 % off. With a camera's size
-    its sigma (1 % prior) says 0.7 % and "ok"; with the size a crop leaves (no camera writes 1000 x 701) the
-    crop's prior, as before mapping, makes it 8 % and not "ok", the error within 2 sigma."""
+    its sigma (1 % prior) says 0.7 % and "ok" by the covariance alone; with the size a crop leaves (no camera
+    writes 1000 x 701) the crop's prior, as before mapping, makes it 8 % and not "ok", the error within 2
+    sigma. The jackknife over regions sees the misfit too (2.3 %: not "ok" at a camera's size either)."""
     from types import SimpleNamespace
 
     from colmap_hartley import stages
     from colmap_hartley.options import load_options
 
     options = load_options(None, {})
+    covariance_only = load_options(None, {"selection": {"jackknife_blocks": 0}})
     focals = [1150.0, 1000.0, 1250.0, 1100.0, 1200.0]
     rec = synthetic(focals, pps=[(W / 2 + 120, H / 2 - 70)] + [(W / 2, H / 2)] * 4, shared=False, noise=0.3, seed=0)
     rec = refine(rec, "held", obs=observations(rec), options=OPTIONS, num_threads=1, covariance=False).rec
     err = abs(math.log1p(focal_errors(rec, focals)[0]))
     assert err > 0.05
-    native = stages.final_sigmas(SimpleNamespace(best=rec), None, options)[1]
+    native = stages.final_sigmas(SimpleNamespace(best=rec), None, covariance_only)[1]
     assert native.trusted and err > 2 * native.focal  # what the size's prior mends
+    assert not stages.final_sigmas(SimpleNamespace(best=rec), None, options)[1].trusted
     rec.cameras[1].width, rec.cameras[1].height = 1000, 701
     cropped = stages.final_sigmas(SimpleNamespace(best=rec), None, options)[1]
     assert not cropped.trusted and err <= 2 * cropped.focal, (err, cropped.focal)
@@ -631,3 +639,35 @@ def test_a_cropped_camera_freed_on_a_subset_of_tracks_brings_its_pose_to_the_who
     sel = _select_handing_back_to(mapper, rec, OPTIONS, num_threads=2)
     assert sel.observations_used < rec.compute_num_observations() and 1 in sel.freed
     assert np.all(np.abs(focal_errors(sel.model, focals)) < 0.005), focal_errors(sel.model, focals)
+
+
+def _coverage_with_and_without_jackknife(smooth_px: float, seeds) -> tuple[float, float, float]:
+    from colmap_hartley.selection.uncertainty import model_sigmas
+
+    covariance_only = dataclasses.replace(OPTIONS, jackknife_blocks=0)
+    err, alone, jack = [], [], []
+    for seed in seeds:
+        focals = list(np.random.default_rng(seed).uniform(1000, 1400, 6))
+        rec = synthetic(focals, shared=False, noise=0.3, smooth_px=smooth_px, seed=seed)
+        fit = refine(rec, "fixed", obs=observations(rec), options=OPTIONS, num_threads=1)
+        cams = [fit.rec.images[i + 1].camera_id for i in range(len(focals))]
+        a = model_sigmas(fit.rec, covariance_only, num_threads=1)
+        b = model_sigmas(fit.rec, OPTIONS, num_threads=1)
+        err += list(np.abs(np.log1p(focal_errors(fit.rec, focals))))
+        alone += [a[c].focal for c in cams]
+        jack += [b[c].focal for c in cams]
+    err, alone, jack = map(np.asarray, (err, alone, jack))
+    return float(np.mean(err <= 2 * alone)), float(np.mean(err <= 2 * jack)), float(np.max(jack / alone))
+
+
+def test_the_sigma_after_mapping_covers_errors_that_neighbouring_points_share():
+    """Six cameras, each its own; every image's observations also move by a smooth field of the scene
+    point (1 px; what a lens that is not SIMPLE_RADIAL does). COLMAP's covariance counts every
+    observation as independent and covers 48 % of the focal errors at 2 sigma (8 seeds); with the
+    jackknife over regions of the scene, 75 %. Without the field the jackknife changes nothing."""
+    alone, jack, _ = _coverage_with_and_without_jackknife(1.0, range(8))
+    assert alone < 0.6, alone
+    assert jack >= 0.7, jack
+    alone, jack, widest = _coverage_with_and_without_jackknife(0.0, range(4))
+    assert alone == jack == 1.0
+    assert widest < 1.2, widest  # measured 1.0: the covariance is the wider one under independent errors

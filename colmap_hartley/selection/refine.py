@@ -16,7 +16,7 @@ from colmap_hartley.colmap.bundle_adjustment import BundleSettings, bundle_adjus
 from colmap_hartley.selection.observations import Observations, residuals
 from colmap_hartley.selection.options import SelectionOptions
 
-__all__ = ["Fit", "intrinsic_covariance", "refine"]
+__all__ = ["Fit", "bundle_adjust", "intrinsic_covariance", "refine"]
 
 logger = logging.getLogger(__name__)
 
@@ -57,8 +57,10 @@ def _variable_params(camera: pycolmap.Camera, refine_focal: bool, refine_pp: boo
     return sorted(idx)
 
 
-def _bundle_adjust(rec: pycolmap.Reconstruction, *, refine_pp: bool, constant_cameras=(),
-                   options: SelectionOptions, num_threads: int, covariance: bool = False):
+def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_pp: bool, constant_cameras=(),
+                  options: SelectionOptions, num_threads: int, covariance: bool = False):
+    """Bundle-adjust every registered image of `rec` in place (the intrinsics of `constant_cameras`
+    held) as `options` say: (Ceres' summary, COLMAP's covariance where asked for and usable)."""
     settings = BundleSettings(refine_principal_point=refine_pp, refine_extra_params=options.refine_extra_params,
                               max_num_iterations=options.max_num_iterations, tolerance=options.tolerance,
                               loss=options.loss, loss_scale=options.loss_scale)
@@ -94,7 +96,7 @@ def intrinsic_covariance(rec: pycolmap.Reconstruction, *, principal_point_free: 
     o = copy.copy(options)
     o.max_num_iterations = 0
     rec = pycolmap.Reconstruction(rec)
-    _, cov = _bundle_adjust(rec, refine_pp=principal_point_free, options=o, num_threads=num_threads, covariance=True)
+    _, cov = bundle_adjust(rec, refine_pp=principal_point_free, options=o, num_threads=num_threads, covariance=True)
     out = {}
     if cov is None:
         return out
@@ -112,8 +114,8 @@ def _alternate(rec: pycolmap.Reconstruction, pp_set: set[int], *, obs: Observati
     others = [c for c in sorted(rec.cameras) if c not in pp_set]
     prev = None
     for _ in range(options.max_alternations):
-        s1, _ = _bundle_adjust(rec, refine_pp=True, constant_cameras=others, options=options, num_threads=num_threads)
-        s2, _ = _bundle_adjust(rec, refine_pp=False, options=options, num_threads=num_threads)
+        s1, _ = bundle_adjust(rec, refine_pp=True, constant_cameras=others, options=options, num_threads=num_threads)
+        s2, _ = bundle_adjust(rec, refine_pp=False, options=options, num_threads=num_threads)
         usable = usable and s1.is_solution_usable() and s2.is_solution_usable()
         cost = float(np.nansum(residuals(rec, obs) ** 2))
         if prev is not None and prev - cost < options.alternation_tolerance * prev:
@@ -159,8 +161,8 @@ def refine(rec: pycolmap.Reconstruction, label: str, *, obs: Observations, optio
         pp_set = {int(c) for c in refine_pp}
     cov = None
     if not pp_set or pp_set == set(cam_ids):
-        summary, cov = _bundle_adjust(rec, refine_pp=bool(pp_set), options=options, num_threads=num_threads,
-                                      covariance=covariance)
+        summary, cov = bundle_adjust(rec, refine_pp=bool(pp_set), options=options, num_threads=num_threads,
+                                     covariance=covariance)
         usable = summary.is_solution_usable()
     else:  # (no covariance for a subset: pycolmap cannot build that problem in one piece)
         usable = _alternate(rec, pp_set, obs=obs, options=options, num_threads=num_threads)

@@ -22,6 +22,7 @@ import pycolmap
 
 from colmap_hartley.calibrate.calibration_options import CalibrationOptions
 from colmap_hartley.calibrate.principal import principal_point_priors
+from colmap_hartley.selection.jackknife import block_jackknife_focal_sigmas
 from colmap_hartley.selection.observations import Observations, residuals
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.refine import intrinsic_covariance
@@ -41,6 +42,7 @@ class CameraSigma:
     focal_marginal: float = float("nan")  # relative, the principal point an unknown of the covariance
     focal_conditional: float = float("nan")  # relative, given the principal point where the model has it
     focal_model: float = 0.0  # relative: the focal's change between principal points at the centre and free
+    focal_jackknife: float = float("nan")  # relative: the spread of refits leaving out one region (`jackknife`)
     trusted: bool = False  # "ok": `focal` within the bound an "ok" before mapping has (set by the caller)
 
 
@@ -93,15 +95,22 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
     describes the noise of the chosen model, and which model is right is uncertain too (on the
     rendered bench the covariance alone covered 62 % of the errors at 2 sigma; docs/reliability.md).
     Beyond `options.max_observations` the covariance is that of a random subset of the tracks (`seed`),
-    scaled to the whole model's by each camera's share of its observations."""
+    scaled to the whole model's by each camera's share of its observations. In a model of three or more
+    images the focal sigma is at least the block jackknife's (`jackknife`: errors that neighbouring
+    points share), scaled the same way."""
     pp_nuisance = rec.num_reg_images() >= options.pp_min_images
     sub, obs = subsample_for_selection(rec, options, seed)
+    share = obs.share(sub) or {}
     cov = intrinsic_covariance(sub, principal_point_free=pp_nuisance, options=options, num_threads=num_threads,
-                               share=obs.share(sub))
+                               share=share)
     if not cov:
         return {}
     n_intr = sum(len(c) for c in cov.values())
     noise = _noise_sigma(sub, obs, n_intr)
+    # Principal points refitted only where the model frees every one (one refit cannot free some).
+    all_free = bool(free_principal_points) and set(map(int, rec.cameras)) <= set(map(int, free_principal_points))
+    jack = block_jackknife_focal_sigmas(sub, options, refine_pp=all_free, num_threads=num_threads,
+                                        seed=seed) if pp_nuisance else {}
     out = {}
     for cid, c in cov.items():
         cam = rec.cameras[cid]
@@ -125,6 +134,8 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
                 conditional = _held_focal_variance(c, f_rows, rows, np.zeros(2))
         rel = noise / focal
         spread = (model_spread or {}).get(int(cid), 0.0)
-        out[int(cid)] = CameraSigma(int(cid), math.hypot(rel * math.sqrt(f_var), spread), pp, noise,
-                                    rel * math.sqrt(marginal), rel * math.sqrt(conditional), spread)
+        jk = jack[cid] * math.sqrt(share.get(int(cid), 1.0)) if cid in jack else float("nan")
+        total = math.hypot(rel * math.sqrt(f_var), spread)
+        out[int(cid)] = CameraSigma(int(cid), max(total, jk) if math.isfinite(jk) else total, pp, noise,
+                                    rel * math.sqrt(marginal), rel * math.sqrt(conditional), spread, jk)
     return out

@@ -1,0 +1,78 @@
+"""A focal sigma that errors shared by neighbouring points cannot hide from: a delete-one-block jackknife.
+
+COLMAP's covariance takes every observation as independent. On real photos the errors of nearby points
+move together (a lens that is not exactly SIMPLE_RADIAL, feature positions that shift alike with the
+viewpoint), so the model's focal lengths move together by more than the covariance says: on fresh
+web-like draws, halves of the points drawn at random agreed with each other to within the covariance,
+halves drawn by region of the scene differed 2-2.5 times as much (docs/reliability.md, "After
+mapping"). The jackknife deletes one region of the scene at a time (k-means blocks of the 3D points),
+refits, and takes the spread of the refits: what the regions disagree on, whatever its cause.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pycolmap
+
+from colmap_hartley.selection.options import SelectionOptions
+from colmap_hartley.selection.refine import bundle_adjust
+
+__all__ = ["block_jackknife_focal_sigmas"]
+
+
+def _blocks(rec: pycolmap.Reconstruction, blocks: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Point ids and their block (k-means on the 3D positions, seeded)."""
+    from scipy.cluster.vq import kmeans2  # only here: the rest of the package does not need it
+
+    ids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
+    xyz = np.array([rec.points3D[int(p)].xyz for p in ids])
+    _, label = kmeans2(xyz, blocks, seed=seed, minit="++")
+    return ids, label
+
+
+def _camera_observations(rec: pycolmap.Reconstruction, ids: np.ndarray, label: np.ndarray, blocks: int
+                         ) -> dict[int, np.ndarray]:
+    """camera_id -> its observations per block."""
+    counts: dict[int, np.ndarray] = {}
+    for pid, b in zip(ids, label, strict=True):
+        for el in rec.points3D[int(pid)].track.elements:
+            cid = int(rec.images[el.image_id].camera_id)
+            counts.setdefault(cid, np.zeros(blocks, int))[b] += 1
+    return counts
+
+
+def block_jackknife_focal_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, refine_pp: bool,
+                                 num_threads: int, seed: int = 0) -> dict[int, float]:
+    """camera_id -> the jackknife std of its log focal over `options.jackknife_blocks` blocks of the
+    points (each refit from `rec` as it is, without that block; `refine_pp`: principal points refined
+    too). A camera that any one block holds more than half of is left out (deleting that block leaves it
+    nearly unobserved: the refit says nothing), as is every camera when the model has too few points
+    (fewer than `jackknife_min_points` per block) or a refit fails."""
+    g = options.jackknife_blocks
+    if g < 2 or rec.num_points3D() < g * options.jackknife_min_points:
+        return {}
+    ids, label = _blocks(rec, g, seed)
+    counts = _camera_observations(rec, ids, label, g)
+    cams = sorted(c for c, n in counts.items() if n.max() <= 0.5 * n.sum())
+    if not cams:
+        return {}
+    o = copy.copy(options)
+    o.max_num_iterations, o.tolerance = options.jackknife_iterations, options.jackknife_tolerance
+    logf = np.full((g, len(cams)), np.nan)
+    for b in range(g):
+        part = pycolmap.Reconstruction(rec)
+        for pid in ids[label == b]:
+            part.delete_point3D(int(pid))
+        summary, _ = bundle_adjust(part, refine_pp=refine_pp, options=o, num_threads=num_threads)
+        if not summary.is_solution_usable():
+            return {}
+        for j, cid in enumerate(cams):
+            cam = part.cameras[cid]
+            logf[b, j] = math.log(float(np.mean([cam.params[i] for i in cam.focal_length_idxs()])))
+    if not np.all(np.isfinite(logf)):
+        return {}
+    var = (g - 1) / g * np.sum((logf - logf.mean(axis=0)) ** 2, axis=0)
+    return {cid: float(math.sqrt(v)) for cid, v in zip(cams, var, strict=True)}
