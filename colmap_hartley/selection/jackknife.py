@@ -23,14 +23,32 @@ from colmap_hartley.selection.refine import bundle_adjust
 __all__ = ["block_jackknife_focal_sigmas"]
 
 
+def _kmeans(xyz: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 20) -> np.ndarray:
+    """The block of each point: Lloyd's k-means from a k-means++ start (numpy; scipy.cluster costs
+    more to import than this takes)."""
+    centres = [xyz[rng.integers(len(xyz))]]
+    d2 = np.sum((xyz - centres[0]) ** 2, axis=1)
+    for _ in range(1, k):  # k-means++: each next centre drawn with probability ~ its squared distance
+        centres.append(xyz[rng.choice(len(xyz), p=d2 / d2.sum()) if d2.sum() > 0 else rng.integers(len(xyz))])
+        d2 = np.minimum(d2, np.sum((xyz - centres[-1]) ** 2, axis=1))
+    c = np.array(centres)
+    label = np.zeros(len(xyz), int)
+    for _ in range(iterations):
+        label = np.argmin(np.sum(c**2, axis=1)[None] - 2 * xyz @ c.T, axis=1)  # |x - c|^2 less |x|^2
+        counts = np.bincount(label, minlength=k)
+        sums = np.stack([np.bincount(label, weights=xyz[:, j], minlength=k) for j in range(3)], 1)
+        new = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], c)
+        if np.allclose(new, c):
+            break
+        c = new
+    return label
+
+
 def _blocks(rec: pycolmap.Reconstruction, blocks: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Point ids and their block (k-means on the 3D positions, seeded)."""
-    from scipy.cluster.vq import kmeans2  # only here: the rest of the package does not need it
-
     ids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
     xyz = np.array([rec.points3D[int(p)].xyz for p in ids])
-    _, label = kmeans2(xyz, blocks, seed=seed, minit="++")
-    return ids, label
+    return ids, _kmeans(xyz, blocks, np.random.default_rng(seed))
 
 
 def _camera_observations(rec: pycolmap.Reconstruction, ids: np.ndarray, label: np.ndarray, blocks: int
