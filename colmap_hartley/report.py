@@ -97,8 +97,8 @@ class ImageSummary:
                "focal_final_sigma": None if self.final_sigma is None else _fin(self.final_sigma.focal, 5),
                "focal_final_status": None if self.final_sigma is None else ("ok" if self.final_sigma.trusted
                                                                            else "weak"),
-               "focal_final_sigma_jackknife": None if self.final_sigma is None
-               else _fin(self.final_sigma.focal_jackknife, 5),
+               "focal_final_sigma_shared": None if self.final_sigma is None
+               else _fin(self.final_sigma.focal_shared, 5),
                "pp_final_sigma": None if self.final_sigma is None or self.final_sigma.principal_point is None
                else [round(v, 3) for v in self.final_sigma.principal_point],
                "registered": self.registered}

@@ -662,11 +662,11 @@ def _coverage_with_and_without_jackknife(smooth_px: float, seeds) -> tuple[float
 def test_the_sigma_after_mapping_covers_errors_that_neighbouring_points_share():
     """Six cameras, each its own; every image's observations also move by a smooth field of the scene
     point (1 px; what a lens that is not SIMPLE_RADIAL does). COLMAP's covariance counts every
-    observation as independent and covers 48 % of the focal errors at 2 sigma (8 seeds); with the
-    jackknife over regions of the scene, 77 %. Without the field the jackknife changes nothing."""
+    observation as independent and covers 48 % of the focal errors at 2 sigma (8 seeds); with what the
+    jackknife over regions of the scene shows beyond it, 81 %. Without the field it adds almost nothing."""
     alone, jack, _ = _coverage_with_and_without_jackknife(1.0, range(8))
     assert alone < 0.6, alone
     assert jack >= 0.7, jack
     alone, jack, widest = _coverage_with_and_without_jackknife(0.0, range(4))
     assert alone == jack == 1.0
-    assert widest < 1.2, widest  # measured 1.0: the covariance is the wider one under independent errors
+    assert widest < 1.2, widest  # measured 1.04

@@ -6,7 +6,8 @@ viewpoint), so the model's focal lengths move together by more than the covarian
 web-like draws, halves of the points drawn at random agreed with each other to within the covariance,
 halves drawn by region of the scene differed 2-2.5 times as much (docs/reliability.md, "After
 mapping"). The jackknife deletes one region of the scene at a time (k-means blocks of the 3D points),
-refits, and takes the spread of the refits: what the regions disagree on, whatever its cause.
+refits, and takes the spread of the refits: what the regions disagree on, whatever its cause. What it
+shows beyond the covariance (on the same subset) is the part the covariance misses.
 """
 
 from __future__ import annotations
@@ -17,10 +18,12 @@ import math
 import numpy as np
 import pycolmap
 
+from colmap_hartley.selection.observations import noise_variance
 from colmap_hartley.selection.options import SelectionOptions
-from colmap_hartley.selection.refine import bundle_adjust
+from colmap_hartley.selection.refine import bundle_adjust, intrinsic_covariance
+from colmap_hartley.selection.subsample import subsample_tracks
 
-__all__ = ["block_jackknife_focal_sigmas"]
+__all__ = ["correlated_focal_variances"]
 
 
 def _kmeans(xyz: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 20) -> np.ndarray:
@@ -62,23 +65,12 @@ def _camera_observations(rec: pycolmap.Reconstruction, ids: np.ndarray, label: n
     return counts
 
 
-def block_jackknife_focal_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, refine_pp: bool,
-                                 num_threads: int, seed: int = 0) -> dict[int, float]:
-    """camera_id -> the jackknife std of its log focal over `options.jackknife_blocks` blocks of the
-    points (each refit from `rec` as it is, without that block; `refine_pp`: principal points refined
-    too). A camera that any one block holds more than half of is left out (deleting that block leaves it
-    nearly unobserved: the refit says nothing), as is every camera when the model has too few points
-    (fewer than `jackknife_min_points` per block) or a refit fails."""
-    g = options.jackknife_blocks
-    if g < 2 or rec.num_points3D() < g * options.jackknife_min_points:
-        return {}
-    ids, label = _blocks(rec, g, seed)
-    counts = _camera_observations(rec, ids, label, g)
-    cams = sorted(c for c, n in counts.items() if n.max() <= 0.5 * n.sum())
-    if not cams:
-        return {}
+def _refit_log_focals(rec: pycolmap.Reconstruction, ids: np.ndarray, label: np.ndarray, cams: list[int],
+                      options: SelectionOptions, *, refine_pp: bool, num_threads: int) -> np.ndarray | None:
+    """[blocks, cameras] log focal of each refit without one block; None when a refit fails."""
     o = copy.copy(options)
     o.max_num_iterations, o.tolerance = options.jackknife_iterations, options.jackknife_tolerance
+    g = options.jackknife_blocks
     logf = np.full((g, len(cams)), np.nan)
     for b in range(g):
         part = pycolmap.Reconstruction(rec)
@@ -86,11 +78,51 @@ def block_jackknife_focal_sigmas(rec: pycolmap.Reconstruction, options: Selectio
             part.delete_point3D(int(pid))
         summary, _ = bundle_adjust(part, refine_pp=refine_pp, options=o, num_threads=num_threads)
         if not summary.is_solution_usable():
-            return {}
+            return None
         for j, cid in enumerate(cams):
             cam = part.cameras[cid]
             logf[b, j] = math.log(float(np.mean([cam.params[i] for i in cam.focal_length_idxs()])))
-    if not np.all(np.isfinite(logf)):
+    return logf if np.all(np.isfinite(logf)) else None
+
+
+def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionOptions, *, refine_pp: bool,
+                               num_threads: int, seed: int = 0) -> dict[int, float]:
+    """camera_id -> the variance of its log focal that errors shared by neighbouring points add to what
+    the covariance says: the delete-one-block jackknife's variance over `options.jackknife_blocks` blocks
+    less the covariance's own (both on a random subset of about `options.jackknife_observations`
+    observations, whole tracks; the refits start at `rec`, principal points refined with `refine_pp`).
+    The shared part does not average out over more points, so it is not scaled back to the whole
+    model; the independent part is the covariance's, which is. A camera that one block holds more than
+    half of is left out (deleting that block leaves it nearly unobserved: the refit says nothing), as is
+    every camera when the subset has fewer than `jackknife_min_points` points per block, a refit fails
+    or COLMAP's covariance does."""
+    g = options.jackknife_blocks
+    if g < 2:
         return {}
-    var = (g - 1) / g * np.sum((logf - logf.mean(axis=0)) ** 2, axis=0)
-    return {cid: float(math.sqrt(v)) for cid, v in zip(cams, var, strict=True)}
+    sub, _ = subsample_tracks(rec, options.jackknife_observations, min_per_image=options.min_observations_per_image,
+                              seed=seed)
+    if sub.num_points3D() < g * options.jackknife_min_points:
+        return {}
+    ids, label = _blocks(sub, g, seed)
+    counts = _camera_observations(sub, ids, label, g)
+    cams = sorted(c for c, n in counts.items() if n.max() <= 0.5 * n.sum())
+    cov = intrinsic_covariance(sub, principal_point_free=refine_pp, options=options, num_threads=num_threads)
+    logf = _refit_log_focals(sub, ids, label, cams, options, refine_pp=refine_pp, num_threads=num_threads) \
+        if cams and cov else None
+    if logf is None:
+        return {}
+    noise2 = noise_variance(sub, sum(len(c) for c in cov.values()))
+    jack = (g - 1) / g * np.sum((logf - logf.mean(axis=0)) ** 2, axis=0)
+    out = {}
+    for j, cid in enumerate(cams):
+        cam, c = sub.cameras[cid], cov.get(cid)
+        if c is None:
+            continue
+        idx = sorted(list(cam.focal_length_idxs()) + (list(cam.principal_point_idxs()) if refine_pp else [])
+                     + (list(cam.extra_params_idxs()) if options.refine_extra_params else []))
+        if c.shape[0] != len(idx):
+            continue
+        f = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
+        own = noise2 * float(np.mean([c[idx.index(i), idx.index(i)] for i in cam.focal_length_idxs()])) / f**2
+        out[cid] = max(float(jack[j]) - own, 0.0)
+    return out

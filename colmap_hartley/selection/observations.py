@@ -118,3 +118,13 @@ def trim_outliers(rec: pycolmap.Reconstruction, alpha: float) -> tuple[pycolmap.
     bad = ~(norm <= bound)  # NaN (point behind the camera) counts as an outlier
     _delete_observations(rec, obs, bad)
     return rec, TrimStats(int(len(norm)), int(bad.sum()), sigma, bound, points_before, rec.num_points3D())
+
+
+def noise_variance(rec: pycolmap.Reconstruction, num_intrinsics: int, obs: Observations | None = None) -> float:
+    """RSS / dof of the model's reprojection errors (px^2), points and poses counted as parameters (3 per
+    point, 6 per frame, less the gauge's 7) with `num_intrinsics`; `obs`: `observations(rec)` if given."""
+    res = residuals(rec, obs if obs is not None else observations(rec))
+    ok = np.isfinite(res[:, 0])
+    frames = sum(1 for f in rec.frames.values() if f.has_pose)
+    dof = 2 * int(ok.sum()) - (3 * rec.num_points3D() + 6 * frames - 7) - num_intrinsics
+    return float(np.sum(res[ok] ** 2)) / max(dof, 1)

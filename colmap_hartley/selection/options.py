@@ -62,11 +62,14 @@ class SelectionOptions:
     # their cost then no longer grows with the points (it still does with the images: docs/scaling.md).
     max_observations: int = 30_000
     min_observations_per_image: int = 100
-    # The focal sigma after mapping is at least the spread of refits that each leave out one of this many
-    # regions of the scene (k-means blocks of the points; `jackknife`), 0: the covariance alone. Blocks
-    # of fewer than `jackknife_min_points` points are too few to say anything; each refit starts at the
-    # model and runs at most `jackknife_iterations` iterations to `jackknife_tolerance`.
+    # The focal sigma after mapping adds what errors shared by neighbouring points add beyond the
+    # covariance: the spread of refits that each leave out one of this many regions of the scene (k-means
+    # blocks of the points; `jackknife`), 0: none, on a random subset of whole tracks of about
+    # `jackknife_observations`. Blocks of fewer than `jackknife_min_points` points are too few to say
+    # anything; each refit starts at the model and runs at most `jackknife_iterations` iterations to
+    # `jackknife_tolerance`.
     jackknife_blocks: int = 16
+    jackknife_observations: int = 8_000
     jackknife_min_points: int = 20
     jackknife_iterations: int = 25
     jackknife_tolerance: float = 1e-8
@@ -76,6 +79,7 @@ class SelectionOptions:
                                      "jackknife_iterations", "jackknife_tolerance",
                                      "max_alternations", "alternation_tolerance", "pp_min_images"),
                      non_negative=("pp_min_observations", "trim_alpha", "max_observations",
-                                   "min_observations_per_image", "jackknife_blocks", "jackknife_min_points"),
+                                   "min_observations_per_image", "jackknife_blocks", "jackknife_min_points",
+                                   "jackknife_observations"),
                      fractions=("max_behind", "split_min_focal_change", "pp_min_shift", "pp_max_sigma",
                                 "pp_max_focal_sigma", "pp_min_border"))

@@ -22,8 +22,8 @@ import pycolmap
 
 from colmap_hartley.calibrate.calibration_options import CalibrationOptions
 from colmap_hartley.calibrate.principal import principal_point_priors
-from colmap_hartley.selection.jackknife import block_jackknife_focal_sigmas
-from colmap_hartley.selection.observations import Observations, residuals
+from colmap_hartley.selection.jackknife import correlated_focal_variances
+from colmap_hartley.selection.observations import noise_variance
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.refine import intrinsic_covariance
 from colmap_hartley.selection.subsample import subsample_for_selection
@@ -42,17 +42,8 @@ class CameraSigma:
     focal_marginal: float = float("nan")  # relative, the principal point an unknown of the covariance
     focal_conditional: float = float("nan")  # relative, given the principal point where the model has it
     focal_model: float = 0.0  # relative: the focal's change between principal points at the centre and free
-    focal_jackknife: float = float("nan")  # relative: the spread of refits leaving out one region (`jackknife`)
+    focal_shared: float = float("nan")  # relative: what errors shared by neighbouring points add (`jackknife`)
     trusted: bool = False  # "ok": `focal` within the bound an "ok" before mapping has (set by the caller)
-
-
-def _noise_sigma(rec: pycolmap.Reconstruction, obs: Observations, num_intrinsics: int) -> float:
-    """sqrt(RSS / dof), points and poses counted as parameters (3 per point, 6 per frame, less the gauge's 7)."""
-    res = residuals(rec, obs)
-    ok = np.isfinite(res[:, 0])
-    frames = sum(1 for f in rec.frames.values() if f.has_pose)
-    dof = 2 * int(ok.sum()) - (3 * rec.num_points3D() + 6 * frames - 7) - num_intrinsics
-    return math.sqrt(float(np.sum(res[ok] ** 2)) / max(dof, 1))
 
 
 def pp_priors(rec: pycolmap.Reconstruction, options: CalibrationOptions) -> dict[int, tuple[float, float]]:
@@ -96,8 +87,8 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
     rendered bench the covariance alone covered 62 % of the errors at 2 sigma; docs/reliability.md).
     Beyond `options.max_observations` the covariance is that of a random subset of the tracks (`seed`),
     scaled to the whole model's by each camera's share of its observations. In a model of three or more
-    images the focal sigma is at least the block jackknife's (`jackknife`: errors that neighbouring
-    points share), scaled the same way."""
+    images a third term, in quadrature, is what errors shared by neighbouring points add beyond the
+    covariance (`jackknife`)."""
     pp_nuisance = rec.num_reg_images() >= options.pp_min_images
     sub, obs = subsample_for_selection(rec, options, seed)
     share = obs.share(sub) or {}
@@ -106,10 +97,10 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
     if not cov:
         return {}
     n_intr = sum(len(c) for c in cov.values())
-    noise = _noise_sigma(sub, obs, n_intr)
+    noise = math.sqrt(noise_variance(sub, n_intr, obs))
     # Principal points refitted only where the model frees every one (one refit cannot free some).
     all_free = bool(free_principal_points) and set(map(int, rec.cameras)) <= set(map(int, free_principal_points))
-    jack = block_jackknife_focal_sigmas(sub, options, refine_pp=all_free, num_threads=num_threads,
+    shared = correlated_focal_variances(rec, options, refine_pp=all_free, num_threads=num_threads,
                                         seed=seed) if pp_nuisance else {}
     out = {}
     for cid, c in cov.items():
@@ -134,8 +125,8 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
                 conditional = _held_focal_variance(c, f_rows, rows, np.zeros(2))
         rel = noise / focal
         spread = (model_spread or {}).get(int(cid), 0.0)
-        jk = jack[cid] * math.sqrt(share.get(int(cid), 1.0)) if cid in jack else float("nan")
-        total = math.hypot(rel * math.sqrt(f_var), spread)
-        out[int(cid)] = CameraSigma(int(cid), max(total, jk) if math.isfinite(jk) else total, pp, noise,
-                                    rel * math.sqrt(marginal), rel * math.sqrt(conditional), spread, jk)
+        corr = shared.get(cid, 0.0)
+        out[int(cid)] = CameraSigma(int(cid), math.sqrt(rel**2 * f_var + spread**2 + corr), pp, noise,
+                                    rel * math.sqrt(marginal), rel * math.sqrt(conditional), spread,
+                                    math.sqrt(corr) if cid in shared else float("nan"))
     return out
