@@ -35,6 +35,7 @@ class BundleSettings:
     tolerance: float | None = None  # Ceres' function, gradient and parameter tolerances (None: Ceres')
     loss: Loss | None = None  # None: COLMAP's default loss
     loss_scale: float = 1.0  # pixels
+    initial_trust_region_radius: float | None = None  # None: Ceres' (1e4)
 
 
 def bundle_adjuster(rec: pycolmap.Reconstruction, config: pycolmap.BundleAdjustmentConfig, settings: BundleSettings,
@@ -54,4 +55,6 @@ def bundle_adjuster(rec: pycolmap.Reconstruction, config: pycolmap.BundleAdjustm
     solver.max_num_iterations = settings.max_num_iterations
     if settings.tolerance is not None:
         solver.function_tolerance = solver.gradient_tolerance = solver.parameter_tolerance = settings.tolerance
+    if settings.initial_trust_region_radius is not None:
+        solver.initial_trust_region_radius = settings.initial_trust_region_radius
     return pycolmap.create_default_ceres_bundle_adjuster(ba, config, rec)

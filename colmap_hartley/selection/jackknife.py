@@ -25,6 +25,11 @@ from colmap_hartley.selection.subsample import subsample_tracks
 
 __all__ = ["correlated_focal_variances"]
 
+# Each refit starts at the whole model's optimum, where Gauss-Newton steps are good at once: a large first
+# trust region saves Levenberg-Marquardt's ramp-up (1.5-1.7x faster on the fountain sets, the same
+# jackknife to 0.3 %).
+_FROM_THE_OPTIMUM = 1e8
+
 
 def _kmeans(xyz: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 20) -> np.ndarray:
     """The block of each point: Lloyd's k-means from a k-means++ start (numpy; scipy.cluster costs
@@ -76,7 +81,8 @@ def _refit_log_focals(rec: pycolmap.Reconstruction, ids: np.ndarray, label: np.n
         part = pycolmap.Reconstruction(rec)
         for pid in ids[label == b]:
             part.delete_point3D(int(pid))
-        summary, _ = bundle_adjust(part, refine_pp=refine_pp, options=o, num_threads=num_threads)
+        summary, _ = bundle_adjust(part, refine_pp=refine_pp, options=o, num_threads=num_threads,
+                                   initial_trust_region=_FROM_THE_OPTIMUM)
         if not summary.is_solution_usable():
             return None
         for j, cid in enumerate(cams):

@@ -58,12 +58,15 @@ def _variable_params(camera: pycolmap.Camera, refine_focal: bool, refine_pp: boo
 
 
 def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_pp: bool, constant_cameras=(),
-                  options: SelectionOptions, num_threads: int, covariance: bool = False):
+                  options: SelectionOptions, num_threads: int, covariance: bool = False,
+                  initial_trust_region: float | None = None):
     """Bundle-adjust every registered image of `rec` in place (the intrinsics of `constant_cameras`
-    held) as `options` say: (Ceres' summary, COLMAP's covariance where asked for and usable)."""
+    held) as `options` say: (Ceres' summary, COLMAP's covariance where asked for and usable).
+    `initial_trust_region`: Ceres' first trust-region radius (None: its default)."""
     settings = BundleSettings(refine_principal_point=refine_pp, refine_extra_params=options.refine_extra_params,
                               max_num_iterations=options.max_num_iterations, tolerance=options.tolerance,
-                              loss=options.loss, loss_scale=options.loss_scale)
+                              loss=options.loss, loss_scale=options.loss_scale,
+                              initial_trust_region_radius=initial_trust_region)
     config = pycolmap.BundleAdjustmentConfig()
     for iid in rec.reg_image_ids():
         config.add_image(iid)
