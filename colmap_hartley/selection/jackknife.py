@@ -18,9 +18,10 @@ import math
 import numpy as np
 import pycolmap
 
-from colmap_hartley.selection.observations import noise_variance
+from colmap_hartley.selection.cameras import mean_focal
+from colmap_hartley.selection.observations import Observations, noise_variance, observations
 from colmap_hartley.selection.options import SelectionOptions
-from colmap_hartley.selection.refine import bundle_adjust, intrinsic_covariance
+from colmap_hartley.selection.refine import bundle_adjust, intrinsic_covariance, variable_params
 from colmap_hartley.selection.subsample import subsample_tracks
 
 __all__ = ["correlated_focal_variances"]
@@ -59,15 +60,12 @@ def _blocks(rec: pycolmap.Reconstruction, blocks: int, seed: int) -> tuple[np.nd
     return ids, _kmeans(xyz, blocks, np.random.default_rng(seed))
 
 
-def _camera_observations(rec: pycolmap.Reconstruction, ids: np.ndarray, label: np.ndarray, blocks: int
-                         ) -> dict[int, np.ndarray]:
+def _camera_observations(rec: pycolmap.Reconstruction, obs: Observations, ids: np.ndarray, label: np.ndarray,
+                         blocks: int) -> dict[int, np.ndarray]:
     """camera_id -> its observations per block."""
-    counts: dict[int, np.ndarray] = {}
-    for pid, b in zip(ids, label, strict=True):
-        for el in rec.points3D[int(pid)].track.elements:
-            cid = int(rec.images[el.image_id].camera_id)
-            counts.setdefault(cid, np.zeros(blocks, int))[b] += 1
-    return counts
+    block = label[np.searchsorted(ids, obs.point_ids)]
+    camera = np.array([rec.images[int(i)].camera_id for i in obs.image_ids], dtype=np.int64)
+    return {int(c): np.bincount(block[camera == c], minlength=blocks) for c in np.unique(camera)}
 
 
 def _refit_log_focals(rec: pycolmap.Reconstruction, ids: np.ndarray, label: np.ndarray, cams: list[int],
@@ -86,8 +84,7 @@ def _refit_log_focals(rec: pycolmap.Reconstruction, ids: np.ndarray, label: np.n
         if not summary.is_solution_usable():
             return None
         for j, cid in enumerate(cams):
-            cam = part.cameras[cid]
-            logf[b, j] = math.log(float(np.mean([cam.params[i] for i in cam.focal_length_idxs()])))
+            logf[b, j] = math.log(mean_focal(part.cameras[cid]))
     return logf if np.all(np.isfinite(logf)) else None
 
 
@@ -110,25 +107,25 @@ def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionO
     if sub.num_points3D() < g * options.jackknife_min_points:
         return {}
     ids, label = _blocks(sub, g, seed)
-    counts = _camera_observations(sub, ids, label, g)
+    obs = observations(sub)
+    counts = _camera_observations(sub, obs, ids, label, g)
     cams = sorted(c for c, n in counts.items() if n.max() <= 0.5 * n.sum())
+    if not cams:
+        return {}
     cov = intrinsic_covariance(sub, principal_point_free=refine_pp, options=options, num_threads=num_threads)
     logf = _refit_log_focals(sub, ids, label, cams, options, refine_pp=refine_pp, num_threads=num_threads) \
-        if cams and cov else None
+        if cov else None
     if logf is None:
         return {}
-    noise2 = noise_variance(sub, sum(len(c) for c in cov.values()))
+    noise2 = noise_variance(sub, sum(len(c) for c in cov.values()), obs)
     jack = (g - 1) / g * np.sum((logf - logf.mean(axis=0)) ** 2, axis=0)
     out = {}
     for j, cid in enumerate(cams):
         cam, c = sub.cameras[cid], cov.get(cid)
-        if c is None:
+        idx = variable_params(cam, True, refine_pp, options.refine_extra_params)
+        if c is None or c.shape[0] != len(idx):
             continue
-        idx = sorted(list(cam.focal_length_idxs()) + (list(cam.principal_point_idxs()) if refine_pp else [])
-                     + (list(cam.extra_params_idxs()) if options.refine_extra_params else []))
-        if c.shape[0] != len(idx):
-            continue
-        f = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
-        own = noise2 * float(np.mean([c[idx.index(i), idx.index(i)] for i in cam.focal_length_idxs()])) / f**2
+        own = noise2 * float(np.mean([c[idx.index(i), idx.index(i)] for i in cam.focal_length_idxs()])) \
+            / mean_focal(cam) ** 2
         out[cid] = max(float(jack[j]) - own, 0.0)
     return out

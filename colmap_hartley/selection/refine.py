@@ -16,7 +16,7 @@ from colmap_hartley.colmap.bundle_adjustment import BundleSettings, bundle_adjus
 from colmap_hartley.selection.observations import Observations, residuals
 from colmap_hartley.selection.options import SelectionOptions
 
-__all__ = ["Fit", "bundle_adjust", "intrinsic_covariance", "refine"]
+__all__ = ["Fit", "bundle_adjust", "intrinsic_covariance", "refine", "variable_params"]
 
 logger = logging.getLogger(__name__)
 
@@ -46,7 +46,8 @@ class Fit:
         return math.sqrt(self.rss / max(self.dof, 1))
 
 
-def _variable_params(camera: pycolmap.Camera, refine_focal: bool, refine_pp: bool, refine_extra: bool) -> list[int]:
+def variable_params(camera: pycolmap.Camera, refine_focal: bool, refine_pp: bool, refine_extra: bool) -> list[int]:
+    """The camera's parameter indices a bundle adjustment refines, in COLMAP's order (its covariance's rows)."""
     idx = []
     if refine_focal:
         idx += list(camera.focal_length_idxs())
@@ -134,7 +135,7 @@ def _intrinsics(rec: pycolmap.Reconstruction, pp_set: set[int], cov, refine_extr
     n_intr = 0
     sig = {}
     for cid in sorted(rec.cameras):
-        idx = _variable_params(rec.cameras[cid], True, cid in pp_set, refine_extra)
+        idx = variable_params(rec.cameras[cid], True, cid in pp_set, refine_extra)
         n_intr += len(idx)
         if cov is not None:
             c = cov.get_other_params_cov(rec.cameras[cid].params)

@@ -22,10 +22,11 @@ import pycolmap
 
 from colmap_hartley.calibrate.calibration_options import CalibrationOptions
 from colmap_hartley.calibrate.principal import principal_point_priors
+from colmap_hartley.selection.cameras import mean_focal
 from colmap_hartley.selection.jackknife import correlated_focal_variances
 from colmap_hartley.selection.observations import noise_variance
 from colmap_hartley.selection.options import SelectionOptions
-from colmap_hartley.selection.refine import intrinsic_covariance
+from colmap_hartley.selection.refine import intrinsic_covariance, variable_params
 from colmap_hartley.selection.subsample import subsample_for_selection
 
 __all__ = ["CameraSigma", "model_sigmas", "pp_priors"]
@@ -105,12 +106,11 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
     out = {}
     for cid, c in cov.items():
         cam = rec.cameras[cid]
-        idx = sorted(list(cam.focal_length_idxs()) + (list(cam.principal_point_idxs()) if pp_nuisance else [])
-                     + (list(cam.extra_params_idxs()) if options.refine_extra_params else []))
+        idx = variable_params(cam, True, pp_nuisance, options.refine_extra_params)
         if c.shape[0] != len(idx):
             continue
         f_rows = [idx.index(i) for i in cam.focal_length_idxs()]
-        focal = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
+        focal = mean_focal(cam)
         f_var = max(float(np.mean([c[r, r] for r in f_rows])), 0.0)
         marginal, conditional = f_var, float("nan")
         pp = None
