@@ -448,6 +448,42 @@ def test_the_sigma_after_mapping_covers_a_principal_point_held_at_a_wrong_centre
     assert np.allclose(s_with, np.hypot(s_alone, [spread[c] for c in cams]))
 
 
+def test_a_model_that_frees_every_principal_point_has_a_sharp_sigma():
+    """Six cameras, each cropped 60-150 px off its centre, all freed: the centre's fit is rejected, so its
+    focal is no candidate and the sigma is the covariance's. With the spread between the two fits added
+    (the rule before) the median |error| / sigma is 0.05; now it is a Gaussian's (0.58, asked 0.4-1.2)
+    and 96 % are within 2 sigma (16 seeds, 96 values). Where some camera is
+    held at the centre, the spread still counts (a wrong centre biases the others)."""
+    from colmap_hartley.selection.stage import Selection
+    from colmap_hartley.selection.uncertainty import model_sigmas
+
+    options = dataclasses.replace(OPTIONS, jackknife_blocks=0)  # the covariance and the spread alone
+    ratio, before = [], []
+    for seed in range(16):
+        rng = np.random.default_rng(seed)
+        focals = list(rng.uniform(1000, 1300, 6))
+        pps = [(W / 2 + rng.choice([-1, 1]) * rng.uniform(60, 150), H / 2 + rng.uniform(-80, 80)) for _ in focals]
+        rec = synthetic(focals, pps=pps, shared=False, noise=0.5, seed=seed)
+        obs = observations(rec)
+        fixed = refine(rec, "fixed", obs=obs, options=options, num_threads=1)
+        fit, d = select_principal_points(fixed, options, num_threads=1, obs=obs)
+        assert sorted(d.freed) == sorted(fit.rec.cameras), d.why
+        spread = Selection(fit.rec, [d]).focal_spread()
+        sig = model_sigmas(fit.rec, options, num_threads=1, free_principal_points=set(d.freed), model_spread=spread)
+        err = np.abs(np.log1p(focal_errors(fit.rec, focals)))
+        for i, e in enumerate(err):
+            c = fit.rec.images[i + 1].camera_id
+            assert sig[c].focal_model == 0.0
+            ratio.append(e / sig[c].focal)
+            before.append(e / math.hypot(sig[c].focal, spread[c]))
+        some = model_sigmas(fit.rec, options, num_threads=1, free_principal_points=set(d.freed[1:]),
+                            model_spread=spread)
+        assert all(some[c].focal_model == spread[c] > 0 for c in fit.rec.cameras)
+    ratio, before = np.array(ratio), np.array(before)
+    assert np.median(before) < 0.3, np.median(before)
+    assert 0.4 <= np.median(ratio) <= 1.2 and np.mean(ratio <= 2) >= 0.9, (np.median(ratio), np.mean(ratio <= 2))
+
+
 def test_a_photo_of_a_cropped_size_held_at_its_centre_is_not_ok_after_mapping():
     """A photo cropped 140 px off its centre, held there by the model: its focal is 8.7 % off. With a camera's size
     its sigma (1 % prior) says 0.7 % and "ok" by the covariance alone; with the size a crop leaves (no camera
