@@ -448,12 +448,12 @@ def test_the_sigma_after_mapping_covers_a_principal_point_held_at_a_wrong_centre
     assert np.allclose(s_with, np.hypot(s_alone, [spread[c] for c in cams]))
 
 
-def test_a_model_that_frees_every_principal_point_has_a_sharp_sigma():
-    """Six cameras, each cropped 60-150 px off its centre, all freed: the centre's fit is rejected, so its
-    focal is no candidate and the sigma is the covariance's. With the spread between the two fits added
-    (the rule before) the median |error| / sigma is 0.05; now it is a Gaussian's (0.58, asked 0.4-1.2)
-    and 96 % are within 2 sigma (16 seeds, 96 values). Where some camera is
-    held at the centre, the spread still counts (a wrong centre biases the others)."""
+def test_a_model_that_frees_every_principal_point_it_determines_has_a_sharp_sigma():
+    """Six cameras, each cropped 60-150 px off its centre, every point determined and freed: the centre's
+    fit is rejected, so its focal is no candidate and the sigma is the covariance's. With the spread
+    between the two fits added (the rule before) the median |error| / sigma is 0.05; now it is a
+    Gaussian's (0.58, asked 0.4-1.2) and 96 % are within 2 sigma (16 seeds, 96 values). Where a point
+    is freed without being determined, the spread still counts (such a fit biases the others)."""
     from colmap_hartley.selection.stage import Selection
     from colmap_hartley.selection.uncertainty import model_sigmas
 
@@ -467,18 +467,19 @@ def test_a_model_that_frees_every_principal_point_has_a_sharp_sigma():
         obs = observations(rec)
         fixed = refine(rec, "fixed", obs=obs, options=options, num_threads=1)
         fit, d = select_principal_points(fixed, options, num_threads=1, obs=obs)
-        assert sorted(d.freed) == sorted(fit.rec.cameras), d.why
-        spread = Selection(fit.rec, [d]).focal_spread()
-        sig = model_sigmas(fit.rec, options, num_threads=1, free_principal_points=set(d.freed), model_spread=spread)
+        assert sorted(d.freed) == sorted(fit.rec.cameras) and all(v.determined for v in d.stats.per_camera), d.why
+        assert Selection(fit.rec, [d]).focal_spread() == {}
+        two_fits = {v.camera_id: abs(math.log(v.focal_free / v.focal_centre)) for v in d.stats.per_camera}
+        sig = model_sigmas(fit.rec, options, num_threads=1, free_principal_points=set(d.freed), model_spread={})
         err = np.abs(np.log1p(focal_errors(fit.rec, focals)))
         for i, e in enumerate(err):
             c = fit.rec.images[i + 1].camera_id
-            assert sig[c].focal_model == 0.0
             ratio.append(e / sig[c].focal)
-            before.append(e / math.hypot(sig[c].focal, spread[c]))
-        some = model_sigmas(fit.rec, options, num_threads=1, free_principal_points=set(d.freed[1:]),
-                            model_spread=spread)
-        assert all(some[c].focal_model == spread[c] > 0 for c in fit.rec.cameras)
+            before.append(e / math.hypot(sig[c].focal, two_fits[c]))
+        one_loose = dataclasses.replace(d.stats.per_camera[0], determined=False)
+        stats = dataclasses.replace(d.stats, per_camera=[one_loose, *d.stats.per_camera[1:]])
+        loose = dataclasses.replace(d, stats=stats)
+        assert Selection(fit.rec, [loose]).focal_spread() == pytest.approx(two_fits)
     ratio, before = np.array(ratio), np.array(before)
     assert np.median(before) < 0.3, np.median(before)
     assert 0.4 <= np.median(ratio) <= 1.2 and np.mean(ratio <= 2) >= 0.9, (np.median(ratio), np.mean(ratio <= 2))

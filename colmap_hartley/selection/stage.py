@@ -72,10 +72,16 @@ class Selection:
 
     def focal_spread(self) -> dict[int, float]:
         """camera -> |log| of its focal's change between the principal-point decision's two fits (every
-        principal point at the centre, every one free); an unusable free fit counts as no change."""
+        principal point at the centre, every one free); an unusable free fit counts as no change.
+        None where the decision freed every camera's point and the data determined each one: the test
+        rejected the centre for all of them, so its fit is no candidate (on web-like photos the
+        spread made the sigmas 5-10x wider than the errors). A point freed without being determined
+        keeps it: such a fit biases the others' focal too (a rendered plane: 0.15 % for 6-15 % off)."""
         out = {}
         for d in self.decisions:
             if d.what is DecisionKind.PRINCIPAL_POINTS:
+                if d.stats.per_camera and all(v.free and v.determined for v in d.stats.per_camera):
+                    continue
                 for v in d.stats.per_camera:
                     if v.focal_centre > 0 and v.focal_free > 0:  # (NaN fails both)
                         out[v.camera_id] = abs(math.log(v.focal_free / v.focal_centre))

@@ -42,7 +42,7 @@ class CameraSigma:
     noise_px: float  # the reprojection noise sigma the covariance was scaled by
     focal_marginal: float = float("nan")  # relative, the principal point an unknown of the covariance
     focal_conditional: float = float("nan")  # relative, given the principal point where the model has it
-    focal_model: float = 0.0  # relative: the focal change between the centre and free fits (0: all free)
+    focal_model: float = 0.0  # relative: the focal's change between principal points at the centre and free
     focal_shared: float = float("nan")  # relative: what errors shared by neighbouring points add (`jackknife`)
     trusted: bool = False  # "ok": `focal` within the bound an "ok" before mapping has (set by the caller)
 
@@ -86,9 +86,6 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
     (every principal point at the centre, every one free), added in quadrature: the covariance
     describes the noise of the chosen model, and which model is right is uncertain too (on the
     rendered bench the covariance alone covered 62 % of the errors at 2 sigma; docs/reliability.md).
-    Not where the model frees every principal point: the selection's test has rejected the centre for
-    them, so its fit is no candidate (sigmas 5-10x too wide on web-like photos without this), while a
-    camera held at a wrong centre biases the others' focal, which the spread measures.
     Beyond `options.max_observations` the covariance is that of a random subset of the tracks (`seed`),
     scaled to the whole model's by each camera's share of its observations. In a model of three or more
     images a third term, in quadrature, is what errors shared by neighbouring points add beyond the
@@ -127,7 +124,7 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
                 f_var = _held_focal_variance(c, f_rows, rows, prior_var)
                 conditional = _held_focal_variance(c, f_rows, rows, np.zeros(2))
         rel = noise / focal
-        spread = 0.0 if all_free else (model_spread or {}).get(int(cid), 0.0)
+        spread = (model_spread or {}).get(int(cid), 0.0)
         corr = shared.get(cid, 0.0)
         out[int(cid)] = CameraSigma(int(cid), math.sqrt(rel**2 * f_var + spread**2 + corr), pp, noise,
                                     rel * math.sqrt(marginal), rel * math.sqrt(conditional), spread,
