@@ -102,7 +102,8 @@ def _table(report: Report, truth: dict[str, float] | None, verbose: bool) -> lis
             status += ", not registered"
         final = f" {_fmt(im.focal_final):>11}" if after else ""
         # after mapping: the model's own sigma for the camera's focal (`selection.uncertainty`)
-        sig2 = f" {_fmt(None if im.final_sigma is None else 100 * im.final_sigma.focal, '{:.2f}%'):>6}"
+        bounded = im.final_sigma is not None and math.isfinite(im.final_sigma.focal)
+        sig2 = f" {_fmt(100 * im.final_sigma.focal if bounded else None, '{:.2f}%'):>6}"
         if truth:
             f = truth.get(name)
             e1 = None if (f is None or im.focal_init is None) else 100 * (im.focal_init / f - 1)

@@ -707,3 +707,28 @@ def test_the_sigma_after_mapping_covers_errors_that_neighbouring_points_share():
     alone, jack, widest = _coverage_with_and_without_jackknife(0.0, range(4))
     assert alone == jack == 1.0
     assert widest < 1.2, widest  # measured 1.04
+
+
+def test_a_refit_that_leaves_a_camera_no_focal_gives_it_no_bound_and_no_crash(monkeypatch):
+    """On a fresh draw of temple crops, leaving one region out sent one camera's focal below zero and init
+    crashed (math domain error) after mapping. Now that camera's focal has no bound (not "ok", no sigma in
+    the report) and the others keep theirs."""
+    from colmap_hartley.selection import jackknife
+    from colmap_hartley.selection.uncertainty import model_sigmas
+
+    focals = [1100.0, 1200.0, 1300.0, 1150.0, 1250.0]
+    rec = synthetic(focals, shared=False, noise=0.3)
+    fit = refine(rec, "fixed", obs=observations(rec), options=OPTIONS, num_threads=1)
+    real, calls = jackknife.bundle_adjust, []
+
+    def collapsing(part, **kwargs):
+        out = real(part, **kwargs)
+        calls.append(1)
+        if len(calls) == 3:  # the third region's refit loses camera 2's focal
+            part.cameras[2].focal_length = -5.0
+        return out
+
+    monkeypatch.setattr(jackknife, "bundle_adjust", collapsing)
+    sigmas = model_sigmas(fit.rec, OPTIONS, num_threads=1)
+    assert math.isinf(sigmas[2].focal) and not sigmas[2].trusted
+    assert all(math.isfinite(s.focal) and s.focal < 0.05 for c, s in sigmas.items() if c != 2)

@@ -70,7 +70,8 @@ def _camera_observations(rec: pycolmap.Reconstruction, obs: Observations, ids: n
 
 def _refit_log_focals(rec: pycolmap.Reconstruction, ids: np.ndarray, label: np.ndarray, cams: list[int],
                       options: SelectionOptions, *, refine_pp: bool, num_threads: int) -> np.ndarray | None:
-    """[blocks, cameras] log focal of each refit without one block; None when a refit fails."""
+    """[blocks, cameras] log focal of each refit without one block (NaN where a refit leaves a camera no
+    positive focal); None when a refit fails."""
     o = copy.copy(options)
     o.max_num_iterations, o.tolerance = options.jackknife_iterations, options.jackknife_tolerance
     g = options.jackknife_blocks
@@ -84,8 +85,9 @@ def _refit_log_focals(rec: pycolmap.Reconstruction, ids: np.ndarray, label: np.n
         if not summary.is_solution_usable():
             return None
         for j, cid in enumerate(cams):
-            logf[b, j] = math.log(mean_focal(part.cameras[cid]))
-    return logf if np.all(np.isfinite(logf)) else None
+            f = mean_focal(part.cameras[cid])
+            logf[b, j] = math.log(f) if 0 < f < math.inf else math.nan
+    return logf
 
 
 def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionOptions, *, refine_pp: bool,
@@ -98,7 +100,8 @@ def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionO
     model; the independent part is the covariance's, which is. A camera that one block holds more than
     half of is left out (deleting that block leaves it nearly unobserved: the refit says nothing), as is
     every camera when the subset has fewer than `jackknife_min_points` points per block, a refit fails
-    or COLMAP's covariance does."""
+    or COLMAP's covariance does. A camera that some refit leaves without a positive focal has no bound
+    (inf): without one region of the scene its focal is not determined (a temple ring of crops)."""
     g = options.jackknife_blocks
     if g < 2:
         return {}
@@ -127,5 +130,5 @@ def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionO
             continue
         own = noise2 * float(np.mean([c[idx.index(i), idx.index(i)] for i in cam.focal_length_idxs()])) \
             / mean_focal(cam) ** 2
-        out[cid] = max(float(jack[j]) - own, 0.0)
+        out[cid] = max(float(jack[j]) - own, 0.0) if np.isfinite(jack[j]) else math.inf
     return out
