@@ -100,7 +100,8 @@ def evaluate_pair(name1: str, name2: str, F: np.ndarray, x1: np.ndarray, x2: np.
     n = len(x1)
     pose = pose_from_fundamental(F, K1, K2, x1, x2)
     if not pose.ok:
-        return SeedCandidate(name1, name2, n, None, None, None, None, 0.0, 1.0, 0.0, Verdict.NO_POSE)
+        return SeedCandidate(name1, name2, n, R=None, t=None, points3D=None, idx1=None, idx2=None,
+                             median_angle_deg=0.0, homography_ratio=1.0, score=0.0, verdict=Verdict.NO_POSE)
     X = pose.points3D
     err = _reprojection_errors(K1, K2, pose.R, pose.t, X, x1, x2)
     keep = pose.in_front & (err < 4.0 * max_error)

@@ -288,6 +288,20 @@ def test_evaluate_pair_reports_too_small_an_angle():
     assert "< 90.0 deg" in cand.verdict_text
 
 
+def test_a_pair_with_no_pose_is_a_candidate_that_fails_not_a_crash(monkeypatch):
+    """A rendered turntable's seed pair gave no pose and init crashed (SeedCandidate built without its
+    verdict); now the pair is a failed candidate and the next one is tried."""
+    from types import SimpleNamespace
+
+    sc = synthetic.random_two_view(np.random.default_rng(6), n_points=200)
+    K1, K2 = geometry.intrinsics(sc.f1, sc.pp1), geometry.intrinsics(sc.f2, sc.pp2)
+    idx = np.arange(len(sc.x1))
+    monkeypatch.setattr(initial_pair, "pose_from_fundamental", lambda *args: SimpleNamespace(ok=False))
+    cand = initial_pair.evaluate_pair("a", "b", sc.F, sc.x1, sc.x2, idx, idx, K1, K2, min_inliers=10,
+                                      min_angle_deg=1.0, max_homography_ratio=0.9, max_error=1.0, h_ratio=0.0)
+    assert cand.verdict is initial_pair.Verdict.NO_POSE and cand.score == 0.0 and cand.R is None
+
+
 def _pairs_with_excess(focals: dict[str, float], reported: float, excess: float, rng) -> list[PairEstimate]:
     """Every pair's log f off by its reported sigma and by a further `excess` the bootstrap does not see."""
     names = sorted(focals)
