@@ -263,3 +263,21 @@ def test_the_map_line_names_the_global_mapper() -> None:
     model = SimpleNamespace(num_reg_images=lambda: 3, num_points3D=lambda: 10)
     assert note_map(mapping.MappingResult({0: model}, [("global mapper", 3)]), 3).endswith(", COLMAP's global mapper")
     assert "global" not in note_map(mapping.MappingResult({0: model}, [("seed", 3)]), 3)
+
+
+def test_an_image_whose_camera_bundle_adjustment_left_bogus_is_taken_out_of_the_model(tmp_path):
+    """On a fresh draw of cropped photos COLMAP's last bundle adjustment left one camera at 49 million px
+    (k1 -1e8), registered; by COLMAP's own rule (focal 0.1-10x the size, extra parameters within 1) it is
+    bogus. Its image is de-registered and the model written again; a model left with one image goes."""
+    from test_selection import synthetic
+
+    good, bad = synthetic([1100.0, 1200.0, 1300.0, 1150.0], shared=False), synthetic([900.0, 1000.0], shared=False)
+    good.cameras[3].focal_length = 4.9e7
+    bad.cameras[2].params = [1000.0, 512.0, 384.0, -3.0]
+    for i, rec in ((0, good), (1, bad)):
+        write_reconstruction(rec, tmp_path / str(i))
+    models = {0: good, 1: bad}
+    assert mapping.drop_bogus_cameras(models, tmp_path) == ["0002.png", "0001.png"]
+    assert sorted(models) == [0] and not (tmp_path / "1").exists()
+    assert good.num_reg_images() == 3 and not any(good.images[i].camera_id == 3 for i in good.reg_image_ids())
+    assert pycolmap.Reconstruction(tmp_path / "0").num_reg_images() == 3

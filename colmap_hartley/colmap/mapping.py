@@ -282,6 +282,35 @@ def _quality(models: Mapping[int, pycolmap.Reconstruction]) -> tuple:
     return (best.num_reg_images(), -(best.compute_mean_reprojection_error() or 0.0))
 
 
+def drop_bogus_cameras(models: dict[int, pycolmap.Reconstruction], folder: Path) -> list[str]:
+    """De-register, in each model, the images whose camera COLMAP's own rule calls bogus (focal length
+    outside 0.1-10x the image size, or an extra parameter beyond 1: its mapper's defaults); the models
+    that change are written again in ``folder/<i>``, those left with fewer than two images removed.
+    COLMAP filters such images while it maps but not after its last bundle adjustment, which on a
+    fresh draw of cropped photos ended one camera at 49 million px. Returns the images taken out."""
+    o = pycolmap.IncrementalMapperOptions()
+    dropped = []
+    for idx in list(models):
+        rec = models[idx]
+        bogus = {c for c, cam in rec.cameras.items()
+                 if cam.has_bogus_params(o.min_focal_length_ratio, o.max_focal_length_ratio, o.max_extra_param)}
+        frames = {rec.images[i].frame_id for i in rec.reg_image_ids() if rec.images[i].camera_id in bogus}
+        if not frames:
+            continue
+        dropped += sorted(rec.images[i].name for i in rec.reg_image_ids() if rec.images[i].frame_id in frames)
+        for f in frames:
+            rec.deregister_frame(f)
+        if rec.num_reg_images() < 2:
+            del models[idx]
+            shutil.rmtree(folder / str(idx), ignore_errors=True)
+        else:
+            write_reconstruction(rec, folder / str(idx))
+    if dropped:
+        logger.warning("%d image(s) left out of the model: COLMAP's bundle adjustment left their camera "
+                       "parameters bogus (%s)", len(dropped), ", ".join(dropped[:5]))
+    return dropped
+
+
 def chosen_mapper(options: MappingOptions, num_images: int) -> Mapper:
     """The mapper for a scene of `num_images` images: "auto" picks the global one from
     `options.global_min_images` on."""
@@ -310,6 +339,7 @@ def run_mapping(db_path: Path, image_dir: Path, output: Path, init_rec: pycolmap
     if chosen_mapper(options, len(images)) is Mapper.GLOBAL:
         models = global_mapping(db_path, image_dir, sparse, options, num_threads=num_threads, seed=seed,
                                 image_names=names, lock_timeout=lock_timeout)
+        drop_bogus_cameras(models, sparse)
         if models or options.mapper is Mapper.GLOBAL:
             return MappingResult(models, [("global mapper", _quality(models)[0])])
         logger.warning("COLMAP's global mapper gave no model of the %d images: mapping incrementally", len(images))
@@ -345,6 +375,7 @@ def run_mapping(db_path: Path, image_dir: Path, output: Path, init_rec: pycolmap
                         len(images), name)
         out = sparse if i == 0 else output / f"sparse-try{i}"
         models = attempt(name, out, tri, own)
+        drop_bogus_cameras(models, out)
         result.attempts.append((name, _quality(models)[0]))
         if _quality(models) > _quality(result.models):
             if best_dir is not None and best_dir != out:
