@@ -231,6 +231,8 @@ def test_auto_maps_incrementally_when_the_global_mapper_gives_no_model(mapper, t
     calls = []
 
     class Model:
+        cameras: dict = {}  # none bogus
+
         def num_reg_images(self):
             return 3
 
