@@ -294,6 +294,8 @@ def drop_bogus_cameras(models: dict[int, pycolmap.Reconstruction], folder: Path)
         rec = models[idx]
         bogus = {c for c, cam in rec.cameras.items()
                  if cam.has_bogus_params(o.min_focal_length_ratio, o.max_focal_length_ratio, o.max_extra_param)}
+        if not bogus:
+            continue
         frames = {rec.images[i].frame_id for i in rec.reg_image_ids() if rec.images[i].camera_id in bogus}
         if not frames:
             continue
