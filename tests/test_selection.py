@@ -40,14 +40,17 @@ def _look_at(centre, target, rng, jitter_deg=3.0):
 
 
 def synthetic(focals, *, pps=None, shared=True, noise=0.3, n_points=700, seed=0, k=0.0, model_focal=None,
-              outliers=0.0, outlier_px=(1.5, 4.0), outlier_set=None, smooth_px=0.0):
+              outliers=0.0, outlier_px=(1.5, 4.0), outlier_set=None, smooth_px=0.0, radial_px=0.0, aspect=0.0):
     """A model of len(focals) views of a box of points; observations = exact projections + noise.
     `shared`: the model gives all images ONE camera (started at `model_focal`, default the median);
     otherwise one camera each at its true focal. Principal points: `pps` (true) but every model
     camera starts at the image centre. A fraction `outliers` of the observations is moved by
     `outlier_px` (uniform range) in a random direction; their (image_id, point2D index) go into
     `outlier_set` when given. `smooth_px`: every image's observations also move by a smooth field of
-    the scene point (amplitude `smooth_px` px, its own per image): errors that neighbouring points share."""
+    the scene point (amplitude `smooth_px` px, its own per image): errors that neighbouring points share.
+    `radial_px`: every image's observations also move radially by its own r^5 term, N(0, `radial_px`)
+    px at the corner (a lens of each photo's own that SIMPLE_RADIAL does not fit). `aspect`: every image's
+    rows are scaled by its own 1 + N(0, `aspect`) (a resize that is not the same across and down)."""
     rng = np.random.default_rng(seed)
     n = len(focals)
     pps = pps if pps is not None else [(W / 2, H / 2)] * n
@@ -76,6 +79,11 @@ def synthetic(focals, *, pps=None, shared=True, noise=0.3, n_points=700, seed=0,
         if smooth_px:
             freq, phase = rng.normal(0, 1.0, (2, 3)), rng.uniform(0, 2 * math.pi, 2)
             uv += smooth_px * np.sin(X @ freq.T + phase)
+        if aspect:  # its own pixel aspect ratio: rows scaled by 1 + N(0, aspect) about the principal point
+            uv[:, 1] = cam.principal_point_y + (uv[:, 1] - cam.principal_point_y) * (1 + rng.normal(0, aspect))
+        if radial_px:
+            d = (uv - [W / 2, H / 2]) / math.hypot(W / 2, H / 2)
+            uv += rng.normal(0, radial_px) * d * np.sum(d**2, axis=1, keepdims=True) ** 2
         bad = rng.random(len(uv)) < outliers
         phi = rng.uniform(0, 2 * math.pi, len(uv))
         uv += (bad * rng.uniform(*outlier_px, len(uv)))[:, None] * np.stack([np.cos(phi), np.sin(phi)], 1)
@@ -732,3 +740,33 @@ def test_a_refit_that_leaves_a_camera_no_focal_gives_it_no_bound_and_no_crash(mo
     sigmas = model_sigmas(fit.rec, OPTIONS, num_threads=1)
     assert math.isinf(sigmas[2].focal) and not sigmas[2].trusted
     assert all(math.isfinite(s.focal) and s.focal < 0.05 for c, s in sigmas.items() if c != 2)
+
+
+def test_the_sigma_after_mapping_covers_errors_that_the_observations_of_one_image_share():
+    """Six cameras, each photo with its own pixel aspect ratio (rows scaled by 1 + N(0, 0.5 %): a resize not
+    the same across and down), which one focal per image cannot fit. The error moves every focal, and it
+    is the same all over each image, so the regions do not show it: at 2 sigma the covariance covers 29 %
+    of the focal errors, with the regions' jackknife 46 %, with the images' too 88 % (8 seeds, median
+    |error| / sigma 0.54). Without the misfit the images' jackknife widens no sigma by more than 20 %."""
+    from colmap_hartley.selection.uncertainty import model_sigmas
+
+    regions_only = dataclasses.replace(OPTIONS, jackknife_image_groups=0)
+
+    def coverage(aspect, seeds):
+        err, regions, both = [], [], []
+        for seed in seeds:
+            focals = list(np.random.default_rng(seed).uniform(1000, 1400, 6))
+            rec = synthetic(focals, shared=False, noise=0.3, aspect=aspect, seed=seed)
+            fit = refine(rec, "fixed", obs=observations(rec), options=OPTIONS, num_threads=1)
+            cams = [fit.rec.images[i + 1].camera_id for i in range(len(focals))]
+            a, b = model_sigmas(fit.rec, regions_only, num_threads=1), model_sigmas(fit.rec, OPTIONS, num_threads=1)
+            err += list(np.abs(np.log1p(focal_errors(fit.rec, focals))))
+            regions += [a[c].focal for c in cams]
+            both += [b[c].focal for c in cams]
+        err, regions, both = map(np.asarray, (err, regions, both))
+        return np.mean(err <= 2 * regions), np.mean(err <= 2 * both), np.median(err / both), np.max(both / regions)
+
+    regions, both, sharp, _ = coverage(0.005, range(8))
+    assert regions < 0.6 and both >= 0.8 and 0.4 <= sharp <= 1.2, (regions, both, sharp)
+    *_, widest = coverage(0.0, range(4))
+    assert widest < 1.2, widest

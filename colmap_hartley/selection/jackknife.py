@@ -8,12 +8,19 @@ halves drawn by region of the scene differed 2-2.5 times as much (docs/reliabili
 mapping"). The jackknife deletes one region of the scene at a time (k-means blocks of the 3D points),
 refits, and takes the spread of the refits: what the regions disagree on, whatever its cause. What it
 shows beyond the covariance (on the same subset) is the part the covariance misses.
+
+A second jackknife leaves out one group of images at a time: where each photo brings errors of its own
+(its lens, crop, resampling), they move every focal of the model together, and the regions cannot show
+it. On fresh web-like draws every final focal of a collection was 1.5 % long or short together, with
+sigmas of 0.6 %; the refits without one image spread by 0.5-1.3 %. Both excesses are added: the
+regions' and the images' errors are different parts of the misfit.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pycolmap
@@ -60,6 +67,14 @@ def _blocks(rec: pycolmap.Reconstruction, blocks: int, seed: int) -> tuple[np.nd
     return ids, _kmeans(xyz, blocks, np.random.default_rng(seed))
 
 
+def _image_groups(rec: pycolmap.Reconstruction, groups: int, seed: int) -> list[list[int]]:
+    """The registered images in `groups` random groups of near-equal size (one image each when fewer)."""
+    ids = np.array(sorted(rec.reg_image_ids()), dtype=np.int64)
+    order = np.random.default_rng([seed, 1]).permutation(len(ids))
+    g = min(groups, len(ids))
+    return [sorted(int(i) for i in ids[order[k::g]]) for k in range(g)]
+
+
 def _camera_observations(rec: pycolmap.Reconstruction, obs: Observations, ids: np.ndarray, label: np.ndarray,
                          blocks: int) -> dict[int, np.ndarray]:
     """camera_id -> its observations per block."""
@@ -68,34 +83,56 @@ def _camera_observations(rec: pycolmap.Reconstruction, obs: Observations, ids: n
     return {int(c): np.bincount(block[camera == c], minlength=blocks) for c in np.unique(camera)}
 
 
-def _refit_log_focals(rec: pycolmap.Reconstruction, ids: np.ndarray, label: np.ndarray, cams: list[int],
-                      options: SelectionOptions, *, refine_pp: bool, num_threads: int) -> np.ndarray | None:
-    """[blocks, cameras] log focal of each refit without one block (NaN where a refit leaves a camera no
-    positive focal); None when a refit fails."""
+def _without_points(ids: np.ndarray) -> Callable[[pycolmap.Reconstruction], None]:
+    return lambda part: [part.delete_point3D(int(p)) for p in ids]
+
+
+def _without_images(image_ids: list[int]) -> Callable[[pycolmap.Reconstruction], None]:
+    return lambda part: [part.deregister_frame(part.images[i].frame_id) for i in image_ids]
+
+
+def _refit_log_focals(rec: pycolmap.Reconstruction, removals: list[Callable[[pycolmap.Reconstruction], None]],
+                      cams: list[int], options: SelectionOptions, *, refine_pp: bool, num_threads: int
+                      ) -> np.ndarray | None:
+    """[removals, cameras] log focal of each refit of `rec` less one removal: NaN where it left the camera
+    no image, inf where the refit left it no positive focal; None when a refit fails."""
     o = copy.copy(options)
     o.max_num_iterations, o.tolerance = options.jackknife_iterations, options.jackknife_tolerance
-    g = options.jackknife_blocks
-    logf = np.full((g, len(cams)), np.nan)
-    for b in range(g):
+    logf = np.full((len(removals), len(cams)), np.nan)
+    for b, remove in enumerate(removals):
         part = pycolmap.Reconstruction(rec)
-        for pid in ids[label == b]:
-            part.delete_point3D(int(pid))
+        remove(part)
+        seen = {part.images[i].camera_id for i in part.reg_image_ids()}
         summary, _ = bundle_adjust(part, refine_pp=refine_pp, options=o, num_threads=num_threads,
                                    initial_trust_region=_FROM_THE_OPTIMUM)
         if not summary.is_solution_usable():
             return None
         for j, cid in enumerate(cams):
-            f = mean_focal(part.cameras[cid])
-            logf[b, j] = math.log(f) if 0 < f < math.inf else math.nan
+            if cid in seen:
+                f = mean_focal(part.cameras[cid])
+                logf[b, j] = math.log(f) if 0 < f < math.inf else math.inf
     return logf
+
+
+def _jackknife_variances(logf: np.ndarray) -> np.ndarray:
+    """Per column: the delete-one jackknife variance over its refits that hold the camera (inf where one
+    lost its focal, NaN where fewer than two hold it)."""
+    out = np.full(logf.shape[1], np.nan)
+    for j in range(logf.shape[1]):
+        v = logf[~np.isnan(logf[:, j]), j]
+        if len(v) >= 2:
+            out[j] = (len(v) - 1) / len(v) * np.sum((v - v.mean()) ** 2) if np.all(np.isfinite(v)) else math.inf
+    return out
 
 
 def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionOptions, *, refine_pp: bool,
                                num_threads: int, seed: int = 0) -> dict[int, float]:
-    """camera_id -> the variance of its log focal that errors shared by neighbouring points add to what
-    the covariance says: the delete-one-block jackknife's variance over `options.jackknife_blocks` blocks
-    less the covariance's own (both on a random subset of about `options.jackknife_observations`
-    observations, whole tracks; the refits start at `rec`, principal points refined with `refine_pp`).
+    """camera_id -> the variance of its log focal that errors shared by neighbouring points, and by the
+    observations of one image, add to what the covariance says: the delete-one-block jackknife's variance
+    over `options.jackknife_blocks` blocks less the covariance's own, plus the same for the delete-one-group
+    jackknife over `options.jackknife_image_groups` groups of images (both on a random subset of about
+    `options.jackknife_observations` observations, whole tracks; the refits start at `rec`, principal
+    points refined with `refine_pp`).
     The shared part does not average out over more points, so it is not scaled back to the whole
     model; the independent part is the covariance's, which is. A camera that one block holds more than
     half of is left out (deleting that block leaves it nearly unobserved: the refit says nothing), as is
@@ -116,12 +153,16 @@ def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionO
     if not cams:
         return {}
     cov = intrinsic_covariance(sub, principal_point_free=refine_pp, options=options, num_threads=num_threads)
-    logf = _refit_log_focals(sub, ids, label, cams, options, refine_pp=refine_pp, num_threads=num_threads) \
-        if cov else None
+    if not cov:
+        return {}
+    removals = [_without_points(ids[label == b]) for b in range(g)]
+    if options.jackknife_image_groups >= 2:
+        removals += [_without_images(group) for group in _image_groups(sub, options.jackknife_image_groups, seed)]
+    logf = _refit_log_focals(sub, removals, cams, options, refine_pp=refine_pp, num_threads=num_threads)
     if logf is None:
         return {}
     noise2 = noise_variance(sub, sum(len(c) for c in cov.values()), obs)
-    jack = (g - 1) / g * np.sum((logf - logf.mean(axis=0)) ** 2, axis=0)
+    by_region, by_image = _jackknife_variances(logf[:g]), _jackknife_variances(logf[g:])
     out = {}
     for j, cid in enumerate(cams):
         cam, c = sub.cameras[cid], cov.get(cid)
@@ -130,5 +171,6 @@ def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionO
             continue
         own = noise2 * float(np.mean([c[idx.index(i), idx.index(i)] for i in cam.focal_length_idxs()])) \
             / mean_focal(cam) ** 2
-        out[cid] = max(float(jack[j]) - own, 0.0) if np.isfinite(jack[j]) else math.inf
+        # each jackknife's excess over the covariance; a camera no image-group refit can do without adds none
+        out[cid] = sum(max(float(v) - own, 0.0) for v in (by_region[j], by_image[j]) if not np.isnan(v))
     return out

@@ -67,8 +67,10 @@ class SelectionOptions:
     # blocks of the points; `jackknife`), 0: none, on a random subset of whole tracks of about
     # `jackknife_observations`. Blocks of fewer than `jackknife_min_points` points are too few to say
     # anything; each refit starts at the model and runs at most `jackknife_iterations` iterations to
-    # `jackknife_tolerance`.
+    # `jackknife_tolerance`. A second jackknife leaves out one of `jackknife_image_groups` random groups
+    # of images at a time (0: none): what each photo's own errors move every focal by.
     jackknife_blocks: int = 16
+    jackknife_image_groups: int = 16
     jackknife_observations: int = 8_000
     jackknife_min_points: int = 20
     jackknife_iterations: int = 25
@@ -79,7 +81,7 @@ class SelectionOptions:
                                      "jackknife_iterations", "jackknife_tolerance",
                                      "max_alternations", "alternation_tolerance", "pp_min_images"),
                      non_negative=("pp_min_observations", "trim_alpha", "max_observations",
-                                   "min_observations_per_image", "jackknife_blocks", "jackknife_min_points",
-                                   "jackknife_observations"),
+                                   "min_observations_per_image", "jackknife_blocks", "jackknife_image_groups",
+                                   "jackknife_min_points", "jackknife_observations"),
                      fractions=("max_behind", "split_min_focal_change", "pp_min_shift", "pp_max_sigma",
                                 "pp_max_focal_sigma", "pp_min_border"))
