@@ -43,7 +43,7 @@ class CameraSigma:
     focal_marginal: float = float("nan")  # relative, the principal point an unknown of the covariance
     focal_conditional: float = float("nan")  # relative, given the principal point where the model has it
     focal_model: float = 0.0  # relative: the focal's change between principal points at the centre and free
-    focal_shared: float = float("nan")  # relative: what errors shared by neighbouring points add (`jackknife`)
+    focal_shared: float = float("nan")  # relative: what errors shared by regions or by images add (`jackknife`)
     trusted: bool = False  # "ok": `focal` within the bound an "ok" before mapping has (set by the caller)
 
 
@@ -86,10 +86,11 @@ def model_sigmas(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
     (every principal point at the centre, every one free), added in quadrature: the covariance
     describes the noise of the chosen model, and which model is right is uncertain too (on the
     rendered bench the covariance alone covered 62 % of the errors at 2 sigma; docs/reliability.md).
+    `Selection.focal_spread` gives none where the data rejected the centre for every camera.
     Beyond `options.max_observations` the covariance is that of a random subset of the tracks (`seed`),
     scaled to the whole model's by each camera's share of its observations. In a model of three or more
-    images a third term, in quadrature, is what errors shared by neighbouring points add beyond the
-    covariance (`jackknife`)."""
+    images a third term, in quadrature, is what errors shared by neighbouring points, or by the
+    observations of one image, add beyond the covariance (`jackknife`)."""
     pp_nuisance = rec.num_reg_images() >= options.pp_min_images
     sub, obs = subsample_for_selection(rec, options, seed)
     share = obs.share(sub) or {}
