@@ -685,23 +685,25 @@ def test_a_cropped_camera_freed_on_a_subset_of_tracks_brings_its_pose_to_the_who
     assert np.all(np.abs(focal_errors(sel.model, focals)) < 0.005), focal_errors(sel.model, focals)
 
 
-def _coverage_with_and_without_jackknife(smooth_px: float, seeds) -> tuple[float, float, float]:
+def _coverage_against(baseline: SelectionOptions, seeds, **field) -> tuple[float, float, float, float]:
+    """Six cameras of their own with the misfit `field` (a `synthetic` keyword): the share of focal errors
+    within 2 sigma with `baseline`'s sigmas and with the full ones, the full ones' median |error| / sigma,
+    and the largest ratio of a full sigma to its baseline."""
     from colmap_hartley.selection.uncertainty import model_sigmas
 
-    covariance_only = dataclasses.replace(OPTIONS, jackknife_blocks=0)
-    err, alone, jack = [], [], []
+    err, base, full = [], [], []
     for seed in seeds:
         focals = list(np.random.default_rng(seed).uniform(1000, 1400, 6))
-        rec = synthetic(focals, shared=False, noise=0.3, smooth_px=smooth_px, seed=seed)
+        rec = synthetic(focals, shared=False, noise=0.3, seed=seed, **field)
         fit = refine(rec, "fixed", obs=observations(rec), options=OPTIONS, num_threads=1)
         cams = [fit.rec.images[i + 1].camera_id for i in range(len(focals))]
-        a = model_sigmas(fit.rec, covariance_only, num_threads=1)
-        b = model_sigmas(fit.rec, OPTIONS, num_threads=1)
+        a, b = model_sigmas(fit.rec, baseline, num_threads=1), model_sigmas(fit.rec, OPTIONS, num_threads=1)
         err += list(np.abs(np.log1p(focal_errors(fit.rec, focals))))
-        alone += [a[c].focal for c in cams]
-        jack += [b[c].focal for c in cams]
-    err, alone, jack = map(np.asarray, (err, alone, jack))
-    return float(np.mean(err <= 2 * alone)), float(np.mean(err <= 2 * jack)), float(np.max(jack / alone))
+        base += [a[c].focal for c in cams]
+        full += [b[c].focal for c in cams]
+    err, base, full = map(np.asarray, (err, base, full))
+    return (float(np.mean(err <= 2 * base)), float(np.mean(err <= 2 * full)), float(np.median(err / full)),
+            float(np.max(full / base)))
 
 
 def test_the_sigma_after_mapping_covers_errors_that_neighbouring_points_share():
@@ -709,10 +711,11 @@ def test_the_sigma_after_mapping_covers_errors_that_neighbouring_points_share():
     point (1 px; what a lens that is not SIMPLE_RADIAL does). COLMAP's covariance counts every
     observation as independent and covers 48 % of the focal errors at 2 sigma (8 seeds); with what the
     jackknife over regions of the scene shows beyond it, 81 %. Without the field it adds almost nothing."""
-    alone, jack, _ = _coverage_with_and_without_jackknife(1.0, range(8))
+    covariance_only = dataclasses.replace(OPTIONS, jackknife_blocks=0)
+    alone, jack, *_ = _coverage_against(covariance_only, range(8), smooth_px=1.0)
     assert alone < 0.6, alone
     assert jack >= 0.7, jack
-    alone, jack, widest = _coverage_with_and_without_jackknife(0.0, range(4))
+    alone, jack, _, widest = _coverage_against(covariance_only, range(4))
     assert alone == jack == 1.0
     assert widest < 1.2, widest  # measured 1.04
 
@@ -748,25 +751,8 @@ def test_the_sigma_after_mapping_covers_errors_that_the_observations_of_one_imag
     is the same all over each image, so the regions do not show it: at 2 sigma the covariance covers 29 %
     of the focal errors, with the regions' jackknife 46 %, with the images' too 88 % (8 seeds, median
     |error| / sigma 0.54). Without the misfit the images' jackknife widens no sigma by more than 20 %."""
-    from colmap_hartley.selection.uncertainty import model_sigmas
-
     regions_only = dataclasses.replace(OPTIONS, jackknife_image_groups=0)
-
-    def coverage(aspect, seeds):
-        err, regions, both = [], [], []
-        for seed in seeds:
-            focals = list(np.random.default_rng(seed).uniform(1000, 1400, 6))
-            rec = synthetic(focals, shared=False, noise=0.3, aspect=aspect, seed=seed)
-            fit = refine(rec, "fixed", obs=observations(rec), options=OPTIONS, num_threads=1)
-            cams = [fit.rec.images[i + 1].camera_id for i in range(len(focals))]
-            a, b = model_sigmas(fit.rec, regions_only, num_threads=1), model_sigmas(fit.rec, OPTIONS, num_threads=1)
-            err += list(np.abs(np.log1p(focal_errors(fit.rec, focals))))
-            regions += [a[c].focal for c in cams]
-            both += [b[c].focal for c in cams]
-        err, regions, both = map(np.asarray, (err, regions, both))
-        return np.mean(err <= 2 * regions), np.mean(err <= 2 * both), np.median(err / both), np.max(both / regions)
-
-    regions, both, sharp, _ = coverage(0.005, range(8))
+    regions, both, sharp, _ = _coverage_against(regions_only, range(8), aspect=0.005)
     assert regions < 0.6 and both >= 0.8 and 0.4 <= sharp <= 1.2, (regions, both, sharp)
-    *_, widest = coverage(0.0, range(4))
+    *_, widest = _coverage_against(regions_only, range(4))
     assert widest < 1.2, widest
