@@ -40,7 +40,7 @@ def _look_at(centre, target, rng, jitter_deg=3.0):
 
 
 def synthetic(focals, *, pps=None, shared=True, noise=0.3, n_points=700, seed=0, k=0.0, model_focal=None,
-              outliers=0.0, outlier_px=(1.5, 4.0), outlier_set=None, smooth_px=0.0, radial_px=0.0, aspect=0.0):
+              outliers=0.0, outlier_px=(1.5, 4.0), outlier_set=None, smooth_px=0.0, aspect=0.0):
     """A model of len(focals) views of a box of points; observations = exact projections + noise.
     `shared`: the model gives all images ONE camera (started at `model_focal`, default the median);
     otherwise one camera each at its true focal. Principal points: `pps` (true) but every model
@@ -48,9 +48,8 @@ def synthetic(focals, *, pps=None, shared=True, noise=0.3, n_points=700, seed=0,
     `outlier_px` (uniform range) in a random direction; their (image_id, point2D index) go into
     `outlier_set` when given. `smooth_px`: every image's observations also move by a smooth field of
     the scene point (amplitude `smooth_px` px, its own per image): errors that neighbouring points share.
-    `radial_px`: every image's observations also move radially by its own r^5 term, N(0, `radial_px`)
-    px at the corner (a lens of each photo's own that SIMPLE_RADIAL does not fit). `aspect`: every image's
-    rows are scaled by its own 1 + N(0, `aspect`) (a resize that is not the same across and down)."""
+    `aspect`: every image's rows are scaled by its own 1 + N(0, `aspect`) (a resize that is not the same
+    across and down)."""
     rng = np.random.default_rng(seed)
     n = len(focals)
     pps = pps if pps is not None else [(W / 2, H / 2)] * n
@@ -81,9 +80,6 @@ def synthetic(focals, *, pps=None, shared=True, noise=0.3, n_points=700, seed=0,
             uv += smooth_px * np.sin(X @ freq.T + phase)
         if aspect:  # its own pixel aspect ratio: rows scaled by 1 + N(0, aspect) about the principal point
             uv[:, 1] = cam.principal_point_y + (uv[:, 1] - cam.principal_point_y) * (1 + rng.normal(0, aspect))
-        if radial_px:
-            d = (uv - [W / 2, H / 2]) / math.hypot(W / 2, H / 2)
-            uv += rng.normal(0, radial_px) * d * np.sum(d**2, axis=1, keepdims=True) ** 2
         bad = rng.random(len(uv)) < outliers
         phi = rng.uniform(0, 2 * math.pi, len(uv))
         uv += (bad * rng.uniform(*outlier_px, len(uv)))[:, None] * np.stack([np.cos(phi), np.sin(phi)], 1)

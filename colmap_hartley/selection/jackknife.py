@@ -26,7 +26,7 @@ import numpy as np
 import pycolmap
 
 from colmap_hartley.selection.cameras import mean_focal
-from colmap_hartley.selection.observations import Observations, noise_variance, observations
+from colmap_hartley.selection.observations import Observations, noise_variance
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.refine import bundle_adjust, intrinsic_covariance, variable_params
 from colmap_hartley.selection.subsample import subsample_tracks
@@ -84,11 +84,17 @@ def _camera_observations(rec: pycolmap.Reconstruction, obs: Observations, ids: n
 
 
 def _without_points(ids: np.ndarray) -> Callable[[pycolmap.Reconstruction], None]:
-    return lambda part: [part.delete_point3D(int(p)) for p in ids]
+    def remove(part: pycolmap.Reconstruction) -> None:
+        for p in ids:
+            part.delete_point3D(int(p))
+    return remove
 
 
 def _without_images(image_ids: list[int]) -> Callable[[pycolmap.Reconstruction], None]:
-    return lambda part: [part.deregister_frame(part.images[i].frame_id) for i in image_ids]
+    def remove(part: pycolmap.Reconstruction) -> None:
+        for i in image_ids:
+            part.deregister_frame(part.images[i].frame_id)
+    return remove
 
 
 def _refit_log_focals(rec: pycolmap.Reconstruction, removals: list[Callable[[pycolmap.Reconstruction], None]],
@@ -142,12 +148,11 @@ def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionO
     g = options.jackknife_blocks
     if g < 2:
         return {}
-    sub, _ = subsample_tracks(rec, options.jackknife_observations, min_per_image=options.min_observations_per_image,
-                              seed=seed)
+    sub, obs = subsample_tracks(rec, options.jackknife_observations,
+                                min_per_image=options.min_observations_per_image, seed=seed)
     if sub.num_points3D() < g * options.jackknife_min_points:
         return {}
     ids, label = _blocks(sub, g, seed)
-    obs = observations(sub)
     counts = _camera_observations(sub, obs, ids, label, g)
     cams = sorted(c for c, n in counts.items() if n.max() <= 0.5 * n.sum())
     if not cams:
