@@ -1,4 +1,4 @@
-"""Robust fundamental matrix for real correspondences (numpy, scipy, OpenCV; no pycolmap).
+"""Robust fundamental matrix for real correspondences (numpy and OpenCV; no pycolmap).
 
 Convention: ``x2^T F x1 = 0`` with x1, x2 in pixels (the convention of `colmap_hartley.solver.hartley`).
 
@@ -17,10 +17,10 @@ from enum import StrEnum
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
 
 from colmap_hartley.solver import geometry
 from colmap_hartley.solver.geometry import sampson_distances
+from colmap_hartley.solver.least_squares import levenberg_marquardt, robust_cost
 from colmap_hartley.validation import check_fields
 
 __all__ = [
@@ -93,33 +93,17 @@ class FundamentalEstimate:
         return self.status is FundamentalStatus.OK
 
 
-def _robust_cost(r: np.ndarray, loss: str, f_scale: float) -> float:
-    """0.5 * sum f_scale^2 rho((r / f_scale)^2), as scipy.optimize.least_squares defines it."""
-    z = (r / f_scale) ** 2
-    if loss == "linear":
-        rho = z
-    elif loss == "huber":
-        rho = np.where(z <= 1, z, 2 * np.sqrt(z) - 1)
-    elif loss == "soft_l1":
-        rho = 2 * (np.sqrt(1 + z) - 1)
-    elif loss == "cauchy":
-        rho = np.log1p(z)
-    else:
-        raise ValueError(f"Unknown loss: {loss!r}")
-    return float(0.5 * f_scale**2 * np.sum(rho))
-
-
 def refine_fundamental(
     F: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, loss: str = "linear", f_scale: float = 1.0,
-    max_nfev: int = 100,
+    max_iterations: int = 50,
 ) -> tuple[np.ndarray, dict]:
     """Minimise the Sampson error (pixels) of correspondences x1, x2 [N, 2] over rank-2 F.
 
     Parametrisation (in Hartley-normalised coordinates, for conditioning): ``F_n = U diag(1, s, 0) V^T``
     with ``U = U0 R(w_u)``, ``V = V0 R(w_v)``, 7 parameters; rank 2 holds by construction.
 
-    ``loss`` and ``f_scale`` are scipy's (``"linear"``, ``"huber"``, ``"soft_l1"``, ``"cauchy"``). The
-    result is kept only if it lowers that cost.
+    ``loss`` and ``f_scale`` are scipy.optimize.least_squares' (``"linear"``, ``"huber"``, ``"soft_l1"``,
+    ``"cauchy"``; `least_squares.levenberg_marquardt`). The result is kept only if it lowers that cost.
 
     Returns the refined F (unit Frobenius norm) and a dict with the initial and final RMS Sampson error.
     """
@@ -150,13 +134,11 @@ def refine_fundamental(
     p0 = np.zeros(7)
     p0[6] = s0
     r0 = residuals(p0)
-    method = "lm" if loss == "linear" and len(x1) >= 7 else "trf"
-    sol = least_squares(residuals, p0, method=method, loss=loss, f_scale=f_scale, max_nfev=max_nfev,
-                        x_scale=1.0)
+    sol = levenberg_marquardt(residuals, p0, loss=loss, scale=f_scale, max_iterations=max_iterations)
     r1 = residuals(sol.x)
     rms0 = float(np.sqrt(np.mean(r0**2)))
     rms1 = float(np.sqrt(np.mean(r1**2)))
-    cost0, cost1 = _robust_cost(r0, loss, f_scale), _robust_cost(r1, loss, f_scale)
+    cost0, cost1 = robust_cost(r0, loss, f_scale), robust_cost(r1, loss, f_scale)
     if not np.isfinite(cost1) or cost1 > cost0:
         return geometry.unit(F), {"refined": False, "rms_before": rms0, "rms_after": rms0}
     return geometry.unit(compose(sol.x)), {"refined": True, "rms_before": rms0, "rms_after": rms1,
