@@ -144,8 +144,7 @@ def test_a_model_without_some_images_keeps_the_others_and_has_a_covariance():
     assert sorted(intrinsic_covariance(part, principal_point_free=False, options=OPTIONS, num_threads=1)) == [1, 3, 5]
     gone = pycolmap.Reconstruction(rec)
     gone.deregister_frame(gone.images[2].frame_id)
-    # why the images leave for good:
-    assert intrinsic_covariance(gone, principal_point_free=False, options=OPTIONS, num_threads=1) == {}
+    assert intrinsic_covariance(gone, principal_point_free=False, options=OPTIONS, num_threads=1) == {}  # why the images leave for good
 
 
 def test_nested_test_numbers():
