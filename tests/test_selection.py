@@ -10,7 +10,7 @@ import pytest
 
 from colmap_hartley.selection import refine as refine_module
 from colmap_hartley.selection.camera_sharing import select_cameras
-from colmap_hartley.selection.cameras import reassign_cameras, split_cameras, without_images
+from colmap_hartley.selection.cameras import reassign_cameras, split_cameras
 from colmap_hartley.selection.decisions import Choice, DecisionKind
 from colmap_hartley.selection.mapper import MapperRun, ModelSize
 from colmap_hartley.selection.observations import TrimStats, observations, residuals, trim_outliers
@@ -129,22 +129,6 @@ def test_split_and_merge_keep_the_model():
     renamed = reassign_cameras(sp, {100 + i: sp.cameras[sp.images[i].camera_id] for i in sp.images}, ids)
     assert sorted(renamed.cameras) == [101, 102, 103, 104, 105]
     assert np.nanmax(np.abs(residuals(renamed, obs) - r0)) < 1e-9
-
-
-def test_a_model_without_some_images_keeps_the_others_and_has_a_covariance():
-    """The images' jackknife refits models without a group of images. Deregistered, their frames stay
-    without a pose and COLMAP's covariance fails on the whole model; gone, it works."""
-    rec = synthetic([1100.0, 1150.0, 1200.0, 1250.0, 1300.0], shared=False, noise=0.3)
-    part = without_images(rec, [2, 4])
-    assert sorted(part.reg_image_ids()) == [1, 3, 5] and sorted(part.cameras) == [1, 3, 5]
-    assert all(e.image_id in (1, 3, 5) for p in part.points3D.values() for e in p.track.elements)
-    assert all(p.track.length() >= 2 for p in part.points3D.values())
-    obs_kept = observations(part)
-    assert np.nanmax(np.abs(residuals(part, obs_kept))) < 2.0  # the same poses and points
-    assert sorted(intrinsic_covariance(part, principal_point_free=False, options=OPTIONS, num_threads=1)) == [1, 3, 5]
-    gone = pycolmap.Reconstruction(rec)
-    gone.deregister_frame(gone.images[2].frame_id)
-    assert intrinsic_covariance(gone, principal_point_free=False, options=OPTIONS, num_threads=1) == {}  # why the images leave for good
 
 
 def test_nested_test_numbers():
@@ -768,57 +752,3 @@ def test_the_sigma_after_mapping_covers_errors_that_the_observations_of_one_imag
     assert regions < 0.6 and both >= 0.8 and 0.4 <= sharp <= 1.2, (regions, both, sharp)
     *_, widest = _coverage_against(regions_only, range(4))
     assert widest < 1.2, widest
-
-
-def test_a_jackknife_excess_counts_only_where_the_test_at_its_level_finds_one():
-    """Without shared errors the jackknife variance of g refits is about its null expectation times
-    chi-square(g - 1) / (g - 1): drawn so, the test rejects at its level. An excess beyond the quantile
-    is counted in the covariance's units (v / null - 1 of it); level 1 counts every excess."""
-    from colmap_hartley.selection.jackknife import excess
-
-    rng = np.random.default_rng(0)
-    for refits, level in [(5, 0.05), (16, 0.05), (16, 0.2)]:
-        draws = 1.4 * rng.chisquare(refits - 1, 20000) / (refits - 1)
-        rate = np.mean([excess(float(v), 1.4, 1.0, refits, level) > 0 for v in draws])
-        assert abs(rate - level) < 0.01, (refits, level, rate)
-    assert excess(4.2, 1.4, 1.0, 16, 0.05) == pytest.approx(2.0)  # three times its null: twice the covariance
-    assert excess(1.3, 1.0, 1.0, 16, 0.05) == 0.0 and excess(1.3, 1.0, 1.0, 16, 1.0) == pytest.approx(0.3)
-    assert excess(3.0, math.nan, 1.0, 16, 0.05) == pytest.approx(2.0)  # no refit covariance: the covariance's
-    assert math.isinf(excess(math.inf, 1.0, 1.0, 16, 0.05)) and excess(math.nan, 1.0, 1.0, 16, 0.05) == 0.0
-
-
-def test_the_jackknife_null_is_the_covariance_for_equal_removals_and_more_for_a_heavy_one():
-    """The expectation without shared errors, (m - 1) / m sum_b (var_b - whole): g equal removals of the
-    data each leave var_b = whole g / (g - 1), and it is `whole`; one removal that takes half the
-    information raises it."""
-    from colmap_hartley.selection.jackknife import _jackknife_variances
-
-    g, whole = 16, np.array([2.0])
-    logf = np.random.default_rng(1).normal(0, 1, (g, 1))
-    _, null, held = _jackknife_variances(logf, np.full((g, 1), whole[0] * g / (g - 1)), whole)
-    assert null[0] == pytest.approx(whole[0]) and held[0] == g
-    heavy = np.full((g, 1), whole[0] * g / (g - 1))
-    heavy[0] = 2 * whole[0]
-    assert _jackknife_variances(logf, heavy, whole)[1][0] > 1.5 * whole[0]
-    logf[3] = np.nan  # a refit without the camera: it does not count
-    assert _jackknife_variances(logf, heavy, whole)[2][0] == g - 1
-
-
-def test_without_shared_errors_the_jackknife_tests_reject_near_their_level(monkeypatch):
-    """Six cameras, no misfit. Against the covariance alone the regions' refits "found" an excess for 37 %
-    of the cameras at 5 % (they spread 1.4 times the covariance: a region weighs more on a focal than its
-    share of the points); against their null expectation, 9 %. The images' (5 refits each): 2 %.
-    Asserted over 8 seeds: at most 20 % and 10 %."""
-    from colmap_hartley.selection import jackknife
-
-    counted, real = {5: [], 16: []}, jackknife.excess
-
-    def spy(variance, null, own, refits, level):
-        out = real(variance, null, own, refits, level)
-        counted[refits].append(out > 0)  # 16: the regions; 5: the images (a camera's own image is one group)
-        return out
-
-    monkeypatch.setattr(jackknife, "excess", spy)
-    _coverage_against(dataclasses.replace(OPTIONS, jackknife_blocks=0), range(8))
-    assert len(counted[5]) == len(counted[16]) == 48
-    assert np.mean(counted[16]) <= 0.2 and np.mean(counted[5]) <= 0.1, (np.mean(counted[16]), np.mean(counted[5]))

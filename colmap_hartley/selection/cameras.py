@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 
-__all__ = ["mean_focal", "reassign_cameras", "shared_camera_groups", "split_cameras", "without_images"]
+__all__ = ["mean_focal", "reassign_cameras", "shared_camera_groups", "split_cameras"]
 
 
 def _camera_like(camera: pycolmap.Camera, camera_id: int) -> pycolmap.Camera:
@@ -23,22 +23,20 @@ def _check_trivial_rigs(rec: pycolmap.Reconstruction) -> None:
 
 
 def reassign_cameras(rec: pycolmap.Reconstruction, cameras: dict[int, pycolmap.Camera],
-                     camera_of: dict[int, int], *, leave_out: frozenset[int] = frozenset()
-                     ) -> pycolmap.Reconstruction:
+                     camera_of: dict[int, int]) -> pycolmap.Reconstruction:
     """A new Reconstruction with the same images (ids, names, keypoints, poses), frames (ids) and
     points (ids, tracks), where image `i` uses camera `camera_of[i]` (default: its own) from
     `cameras` (default: `rec`'s). Every camera gets a trivial rig with rig_id = camera_id (COLMAP
     4.2.1: a shared camera is one rig with many frames, one frame per image); frame ids are kept,
-    so the model stays consistent with a database that has the same assignment. The images of
-    `leave_out` are not in it (nor their observations, nor the points left with fewer than two)."""
+    so the model stays consistent with a database that has the same assignment."""
     _check_trivial_rigs(rec)
     cams = {cid: _camera_like(c, cid) for cid, c in rec.cameras.items()}
     cams.update({cid: _camera_like(c, cid) for cid, c in cameras.items()})
-    assign = {iid: int(camera_of.get(iid, im.camera_id)) for iid, im in rec.images.items() if iid not in leave_out}
+    assign = {iid: int(camera_of.get(iid, im.camera_id)) for iid, im in rec.images.items()}
     out = pycolmap.Reconstruction()
     for cid in sorted(set(assign.values())):
         out.add_camera_with_trivial_rig(cams[cid])
-    for iid in sorted(assign):
+    for iid in sorted(rec.images):
         src = rec.images[iid]
         cid = assign[iid]
         frame = pycolmap.Frame()
@@ -54,13 +52,10 @@ def reassign_cameras(rec: pycolmap.Reconstruction, cameras: dict[int, pycolmap.C
             out.frames[src.frame_id].rig_from_world = src.cam_from_world()
             out.register_frame(src.frame_id)
     for pid, p in rec.points3D.items():
-        elements = [e for e in p.track.elements if e.image_id not in leave_out]
-        if len(elements) < 2:
-            continue
         q = pycolmap.Point3D()
         q.xyz = p.xyz
         q.color = p.color
-        q.track = pycolmap.Track(elements)
+        q.track = pycolmap.Track(list(p.track.elements))
         q.error = p.error
         out.add_point3D_with_id(pid, q)
     return out
@@ -89,12 +84,6 @@ def split_cameras(rec: pycolmap.Reconstruction, image_ids=None, new_camera_ids: 
         cameras[cid] = _camera_like(src, cid)
         camera_of[iid] = cid
     return reassign_cameras(rec, cameras, camera_of)
-
-
-def without_images(rec: pycolmap.Reconstruction, image_ids) -> pycolmap.Reconstruction:
-    """A new Reconstruction without the images `image_ids`: not deregistered but gone, frames and all
-    (COLMAP's covariance fails on a model holding a frame without a pose)."""
-    return reassign_cameras(rec, {}, {}, leave_out=frozenset(int(i) for i in image_ids))
 
 
 def shared_camera_groups(rec: pycolmap.Reconstruction) -> dict[int, list[int]]:

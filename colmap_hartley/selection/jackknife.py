@@ -14,10 +14,6 @@ A second jackknife leaves out one group of images at a time: where each photo br
 it. On fresh web-like draws every final focal of a collection was 1.5 % long or short together, with
 sigmas of 0.6 %; the refits without one image spread by 0.5-1.3 %. Both excesses are added: the
 regions' and the images' errors are different parts of the misfit.
-
-Each excess counts only where a test at a stated level says the refits spread more than the covariance
-allows: with few refits (a model of 7-8 images has one image per group) the jackknife's own noise would
-otherwise be read as an excess, and widen every sigma by about a fifth on average.
 """
 
 from __future__ import annotations
@@ -28,9 +24,8 @@ from collections.abc import Callable
 
 import numpy as np
 import pycolmap
-from scipy.special import chdtri  # the chi-square's inverse survival function (scipy.stats: 0.3 s to import)
 
-from colmap_hartley.selection.cameras import mean_focal, without_images
+from colmap_hartley.selection.cameras import mean_focal
 from colmap_hartley.selection.observations import Observations, noise_variance
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.refine import bundle_adjust, intrinsic_covariance, variable_params
@@ -88,89 +83,52 @@ def _camera_observations(rec: pycolmap.Reconstruction, obs: Observations, ids: n
     return {int(c): np.bincount(block[camera == c], minlength=blocks) for c in np.unique(camera)}
 
 
-def _without_points(ids: np.ndarray) -> Callable[[pycolmap.Reconstruction], pycolmap.Reconstruction]:
-    def remove(rec: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
-        part = pycolmap.Reconstruction(rec)
+def _without_points(ids: np.ndarray) -> Callable[[pycolmap.Reconstruction], None]:
+    def remove(part: pycolmap.Reconstruction) -> None:
         for p in ids:
             part.delete_point3D(int(p))
-        return part
     return remove
 
 
-def _without_images(image_ids: list[int]) -> Callable[[pycolmap.Reconstruction], pycolmap.Reconstruction]:
-    return lambda rec: without_images(rec, image_ids)
+def _without_images(image_ids: list[int]) -> Callable[[pycolmap.Reconstruction], None]:
+    def remove(part: pycolmap.Reconstruction) -> None:
+        for i in image_ids:
+            part.deregister_frame(part.images[i].frame_id)
+    return remove
 
 
-def _log_focal_variance(cam: pycolmap.Camera, c: np.ndarray | None, options: SelectionOptions, refine_pp: bool
-                        ) -> float:
-    """Var of log f for unit noise, from the camera's block of COLMAP's covariance (NaN without one)."""
-    idx = variable_params(cam, True, refine_pp, options.refine_extra_params)
-    if c is None or c.shape[0] != len(idx):
-        return math.nan
-    return float(np.mean([c[idx.index(i), idx.index(i)] for i in cam.focal_length_idxs()])) / mean_focal(cam) ** 2
-
-
-def _refit_log_focals(rec: pycolmap.Reconstruction,
-                      removals: list[Callable[[pycolmap.Reconstruction], pycolmap.Reconstruction]],
+def _refit_log_focals(rec: pycolmap.Reconstruction, removals: list[Callable[[pycolmap.Reconstruction], None]],
                       cams: list[int], options: SelectionOptions, *, refine_pp: bool, num_threads: int
-                      ) -> tuple[np.ndarray, np.ndarray] | None:
-    """[removals, cameras] log focal of each refit of `rec` less one removal (NaN where it left the camera
-    no image, inf where the refit left it no positive focal) and its variance for unit noise (the
-    refit's covariance; NaN where COLMAP's fails); None when a refit fails."""
+                      ) -> np.ndarray | None:
+    """[removals, cameras] log focal of each refit of `rec` less one removal: NaN where it left the camera
+    no image, inf where the refit left it no positive focal; None when a refit fails."""
     o = copy.copy(options)
     o.max_num_iterations, o.tolerance = options.jackknife_iterations, options.jackknife_tolerance
-    logf, var = np.full((len(removals), len(cams)), np.nan), np.full((len(removals), len(cams)), np.nan)
+    logf = np.full((len(removals), len(cams)), np.nan)
     for b, remove in enumerate(removals):
-        part = remove(rec)
+        part = pycolmap.Reconstruction(rec)
+        remove(part)
         seen = {part.images[i].camera_id for i in part.reg_image_ids()}
-        summary, cov = bundle_adjust(part, refine_pp=refine_pp, options=o, num_threads=num_threads,
-                                     initial_trust_region=_FROM_THE_OPTIMUM, covariance=True)
+        summary, _ = bundle_adjust(part, refine_pp=refine_pp, options=o, num_threads=num_threads,
+                                   initial_trust_region=_FROM_THE_OPTIMUM)
         if not summary.is_solution_usable():
             return None
         for j, cid in enumerate(cams):
             if cid in seen:
-                cam = part.cameras[cid]
-                f = mean_focal(cam)
+                f = mean_focal(part.cameras[cid])
                 logf[b, j] = math.log(f) if 0 < f < math.inf else math.inf
-                if cov is not None and 0 < f < math.inf:
-                    c = cov.get_other_params_cov(cam.params)
-                    var[b, j] = _log_focal_variance(cam, None if c is None else np.asarray(c), options, refine_pp)
-    return logf, var
+    return logf
 
 
-def _jackknife_variances(logf: np.ndarray, var: np.ndarray, whole: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _jackknife_variances(logf: np.ndarray) -> np.ndarray:
     """Per column: the delete-one jackknife variance over its refits that hold the camera (inf where one
-    lost its focal, NaN where fewer than two hold it); what it would be without any shared error, for
-    unit noise; and how many refits hold it. The latter: a refit's estimate differs from the whole fit's
-    by an error of variance var_b - whole (the whole fit is efficient, so the two are uncorrelated), so
-    the jackknife's expectation is (m - 1) / m sum_b (var_b - whole): `whole` itself for equal removals,
-    more where one removal weighs more on the focal than its share (an image that holds the widest
-    baseline). NaN where a refit's covariance is missing."""
-    k = logf.shape[1]
-    out, null, held = np.full(k, np.nan), np.full(k, np.nan), np.sum(~np.isnan(logf), axis=0)
-    for j in range(k):
-        rows = ~np.isnan(logf[:, j])
-        v, m = logf[rows, j], int(rows.sum())
-        if m >= 2:
-            out[j] = (m - 1) / m * np.sum((v - v.mean()) ** 2) if np.all(np.isfinite(v)) else math.inf
-            null[j] = (m - 1) / m * float(np.sum(np.maximum(var[rows, j] - whole[j], 0.0)))
-    return out, null, held
-
-
-def excess(variance: float, null: float, own: float, refits: int, level: float) -> float:
-    """What a jackknife's `variance` over `refits` refits shows beyond the covariance's `own`: the part of
-    it beyond `null` (its expectation without shared errors, `_jackknife_variances`), in the covariance's
-    units (a removal that weighs more on the focal magnifies shared errors as it does noise), where the
-    chi-square test at `level` rejects "no shared error" (the jackknife variance is then about
-    null x chi-square(g - 1) / (g - 1)); 0 where it does not. level 1: every excess counts."""
-    null = null if null > 0 else own  # no refit covariance: the equal removals' expectation
-    if np.isnan(variance) or refits < 2 or variance <= null:
-        return 0.0
-    if math.isinf(variance) or own <= 0:
-        return variance
-    dof = refits - 1
-    return own * (variance / null - 1) if variance / null > chdtri(dof, level) / dof else 0.0
+    lost its focal, NaN where fewer than two hold it)."""
+    out = np.full(logf.shape[1], np.nan)
+    for j in range(logf.shape[1]):
+        v = logf[~np.isnan(logf[:, j]), j]
+        if len(v) >= 2:
+            out[j] = (len(v) - 1) / len(v) * np.sum((v - v.mean()) ** 2) if np.all(np.isfinite(v)) else math.inf
+    return out
 
 
 def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionOptions, *, refine_pp: bool,
@@ -186,8 +144,7 @@ def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionO
     half of is left out (deleting that block leaves it nearly unobserved: the refit says nothing), as is
     every camera when the subset has fewer than `jackknife_min_points` points per block, a refit fails
     or COLMAP's covariance does. A camera that some refit leaves without a positive focal has no bound
-    (inf): without one region of the scene its focal is not determined (a temple ring of crops). Each
-    excess counts where the chi-square test at `options.jackknife_level` finds one (`excess`)."""
+    (inf): without one region of the scene its focal is not determined (a temple ring of crops)."""
     g = options.jackknife_blocks
     if g < 2:
         return {}
@@ -206,18 +163,19 @@ def correlated_focal_variances(rec: pycolmap.Reconstruction, options: SelectionO
     removals = [_without_points(ids[label == b]) for b in range(g)]
     if options.jackknife_image_groups >= 2:
         removals += [_without_images(group) for group in _image_groups(sub, options.jackknife_image_groups, seed)]
-    refits = _refit_log_focals(sub, removals, cams, options, refine_pp=refine_pp, num_threads=num_threads)
-    if refits is None:
+    logf = _refit_log_focals(sub, removals, cams, options, refine_pp=refine_pp, num_threads=num_threads)
+    if logf is None:
         return {}
-    logf, var = refits
     noise2 = noise_variance(sub, sum(len(c) for c in cov.values()), obs)
-    whole = np.array([_log_focal_variance(sub.cameras[cid], cov.get(cid), options, refine_pp) for cid in cams])
-    jackknifes = [_jackknife_variances(logf[:g], var[:g], whole), _jackknife_variances(logf[g:], var[g:], whole)]
+    by_region, by_image = _jackknife_variances(logf[:g]), _jackknife_variances(logf[g:])
     out = {}
     for j, cid in enumerate(cams):
-        if np.isnan(whole[j]):
+        cam, c = sub.cameras[cid], cov.get(cid)
+        idx = variable_params(cam, True, refine_pp, options.refine_extra_params)
+        if c is None or c.shape[0] != len(idx):
             continue
+        own = noise2 * float(np.mean([c[idx.index(i), idx.index(i)] for i in cam.focal_length_idxs()])) \
+            / mean_focal(cam) ** 2
         # each jackknife's excess over the covariance; a camera no image-group refit can do without adds none
-        out[cid] = sum(excess(float(v[j]), noise2 * float(e[j]), noise2 * float(whole[j]), int(n[j]),
-                              options.jackknife_level) for v, e, n in jackknifes)
+        out[cid] = sum(max(float(v) - own, 0.0) for v in (by_region[j], by_image[j]) if not np.isnan(v))
     return out

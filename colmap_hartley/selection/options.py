@@ -68,15 +68,13 @@ class SelectionOptions:
     # `jackknife_observations`. Blocks of fewer than `jackknife_min_points` points are too few to say
     # anything; each refit starts at the model and runs at most `jackknife_iterations` iterations to
     # `jackknife_tolerance`. A second jackknife leaves out one of `jackknife_image_groups` random groups
-    # of images at a time (0: none): what each photo's own errors move every focal by. Each excess over
-    # the covariance counts where a chi-square test at `jackknife_level` finds it (1: always).
+    # of images at a time (0: none): what each photo's own errors move every focal by.
     jackknife_blocks: int = 16
     jackknife_image_groups: int = 16
     jackknife_observations: int = 8_000
     jackknife_min_points: int = 20
     jackknife_iterations: int = 25
     jackknife_tolerance: float = 1e-8
-    jackknife_level: float = 0.05
 
     def __post_init__(self):
         check_fields(self, positive=("alpha", "split_z", "pp_z", "loss_scale", "max_num_iterations", "tolerance",
@@ -86,4 +84,4 @@ class SelectionOptions:
                                    "min_observations_per_image", "jackknife_blocks", "jackknife_image_groups",
                                    "jackknife_min_points", "jackknife_observations"),
                      fractions=("max_behind", "split_min_focal_change", "pp_min_shift", "pp_max_sigma",
-                                "pp_max_focal_sigma", "pp_min_border", "jackknife_level"))
+                                "pp_max_focal_sigma", "pp_min_border"))
