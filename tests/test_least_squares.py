@@ -12,7 +12,8 @@ def _problem(seed: int):
     """A damped oscillation a exp(-b t) cos(c t + d) + e, noise 0.05, 15 % gross outliers."""
     rng = np.random.default_rng(seed)
     t = np.linspace(0, 6, 120)
-    truth = np.array([rng.uniform(1, 2), rng.uniform(0.1, 0.5), rng.uniform(1, 3), rng.uniform(0, 1), rng.uniform(-1, 1)])
+    truth = np.array([rng.uniform(1, 2), rng.uniform(0.1, 0.5), rng.uniform(1, 3), rng.uniform(0, 1),
+                      rng.uniform(-1, 1)])
 
     def model(p):
         return p[0] * np.exp(-p[1] * t) * np.cos(p[2] * t + p[3]) + p[4]
