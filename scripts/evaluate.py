@@ -61,6 +61,7 @@ from colmap_hartley.colmap import database, features, mapping, matching  # noqa:
 from colmap_hartley.colmap.conventions import default_focal  # noqa: E402
 from colmap_hartley.colmap.models import read_model  # noqa: E402
 from colmap_hartley.options import as_dict, load_options  # noqa: E402
+from colmap_hartley.report import CollectionReport  # noqa: E402
 from colmap_hartley.statuses import describe  # noqa: E402
 
 logger = logging.getLogger("evaluate")
@@ -275,7 +276,8 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
         link.symlink_to((s.image_dir / n).resolve())
     sizes = {n: (r.width, r.height) for n, r in database.read_images(db).items()}
     res: dict = {"method": method, "ok": True, "error": None, "timings_s": {}, "focal_before": {},
-                 "focal_status": {}, "focal_sigma": {}, "focal_ok": {}, "notes": [], "models": {}}
+                 "focal_status": {}, "focal_sigma": {}, "focal_ok": {}, "focal_final_sigma": {},
+           "focal_final_ok": {}, "notes": [], "models": {}}
     pycolmap.set_random_seed(SEED)
     t0 = time.perf_counter()
     try:
@@ -294,14 +296,23 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
                 res["focal_status"][n] = describe(v.focal_status, v.focal_detail)
                 res["focal_ok"][n] = v.focal_status is FocalStatus.OK
                 res["focal_sigma"][n] = v.focal_sigma if v.focal_init is not None else None
-            seed = report.seed.seed  # None when the pipeline let COLMAP pick its own seed
+                if v.final_sigma is not None:  # after mapping (`focal_final_sigma`, relative; inf: no bound)
+                    res["focal_final_sigma"][n] = v.final_sigma.focal if math.isfinite(v.final_sigma.focal) else None
+                    res["focal_final_ok"][n] = bool(v.final_sigma.trusted)
+            # a collection the pipeline split into scenes: the largest scene's report, every scene's models
+            scenes = [(r, work / "out" / f"scene{i}") for i, r in enumerate(report.scenes) if r is not None] \
+                if isinstance(report, CollectionReport) else [(report, work / "out")]
+            main = max(scenes, key=lambda s: s[0].registered_images)[0] if scenes else None
+            seed = None if main is None else main.seed.seed  # None when COLMAP picked its own seed
             res["initial_pair"] = None if seed is None else [seed.name1, seed.name2]
-            res["camera_groups"] = report.camera_groups
-            sparse = work / "out" / "sparse"
-            if sparse.is_dir():
-                for d in sorted(sparse.iterdir()):
+            res["camera_groups"] = None if main is None else main.camera_groups
+            if len(scenes) > 1:
+                res["notes"].append(f"split into {len(scenes)} scenes")
+            for _, folder in scenes:
+                sparse = folder / "sparse"
+                for d in sorted(sparse.iterdir()) if sparse.is_dir() else []:
                     if d.is_dir() and d.name.isdigit() and (d / "images.bin").exists():
-                        res["models"][int(d.name)] = read_model(d)
+                        res["models"][len(res["models"])] = read_model(d)
         elif method == "colmap_default":
             res["focal_before"] = db_focals(db)
             t = time.perf_counter()
@@ -369,6 +380,8 @@ def evaluate_run(res: dict, s: ImageSet, names: list[str]) -> dict:
                         "focal_before_err_pct": _pct(f0, fg), "focal_after_err_pct": _pct(f1, fg),
                         "focal_status": res["focal_status"].get(n), "focal_ok": res["focal_ok"].get(n, False),
                         "focal_sigma": res["focal_sigma"].get(n),
+                        "focal_final_sigma": res["focal_final_sigma"].get(n),
+                        "focal_final_ok": res["focal_final_ok"].get(n, False),
                         "pp_err_px": (float(np.hypot(*(est_pp[n] - s.pp[n])))
                                       if n in est_pp and n in s.pp else None),
                         "focal_after_over_max_side": None if f1 is None or not w else f1 / max(w, h)}

@@ -308,8 +308,9 @@ def drop_bogus_cameras(models: dict[int, pycolmap.Reconstruction], folder: Path)
         else:
             write_reconstruction(rec, folder / str(idx))
     if dropped:
+        names = sorted(set(dropped))  # an image can be in two of the models
         logger.warning("%d image(s) left out of the model: COLMAP's bundle adjustment left their camera "
-                       "parameters bogus (%s)", len(dropped), ", ".join(dropped[:5]))
+                       "parameters bogus (%s)", len(names), ", ".join(names[:5]))
     return dropped
 
 
