@@ -1,6 +1,6 @@
 """Levenberg-Marquardt for small robust least squares (a handful of parameters, many residuals), numpy only.
 
-scipy.optimize does this too, but importing it costs about 0.9 s on every command, longer than the
+scipy.optimize does this too, but importing it costs about 0.5 s on every command, longer than the
 refinements of a small collection take. The robust loss is handled by iteratively reweighted least
 squares: each step solves the weighted normal equations with weights rho'(z), z = (r / scale)^2, and is
 kept only if it lowers the robust cost, so the cost falls monotonically to a stationary point of it.
