@@ -12,7 +12,7 @@ from colmap_hartley.selection.cameras import mean_focal, shared_camera_groups, s
 from colmap_hartley.selection.decisions import Choice, Decision, DecisionKind, SharedCamera
 from colmap_hartley.selection.observations import Observations, observations
 from colmap_hartley.selection.options import SelectionOptions
-from colmap_hartley.selection.refine import Fit, intrinsic_covariance, refine
+from colmap_hartley.selection.refine import FROM_THE_OPTIMUM, Fit, intrinsic_covariance, refine
 from colmap_hartley.selection.statistics import NestedTest, nested_test
 from colmap_hartley.serialize import jsonable
 
@@ -119,7 +119,9 @@ def select_cameras(rec: pycolmap.Reconstruction, options: SelectionOptions, *, n
     shared camera. Why: docs/measurements.md, "Model selection after mapping"."""
     obs = obs if obs is not None else observations(rec)
     decisions = []
-    current = refine(rec, "as given", obs=obs, options=options, num_threads=num_threads, covariance=False)
+    # the mapper left the model at its optimum (of all its tracks; this subset's is next to it)
+    current = refine(rec, "as given", obs=obs, options=options, num_threads=num_threads, covariance=False,
+                     initial_trust_region=FROM_THE_OPTIMUM)
     for cid, group in shared_camera_groups(rec).items():
         split, decision = _camera_decision(rec, current, cid, group, obs=obs, options=options,
                                            num_threads=num_threads)

@@ -28,15 +28,11 @@ import pycolmap
 from colmap_hartley.selection.cameras import mean_focal
 from colmap_hartley.selection.observations import Observations, noise_variance
 from colmap_hartley.selection.options import SelectionOptions
-from colmap_hartley.selection.refine import bundle_adjust, intrinsic_covariance, variable_params
+from colmap_hartley.selection.refine import FROM_THE_OPTIMUM, bundle_adjust, intrinsic_covariance, variable_params
 from colmap_hartley.selection.subsample import subsample_tracks
 
 __all__ = ["correlated_focal_variances"]
 
-# Each refit starts at the whole model's optimum, where Gauss-Newton steps are good at once: a large first
-# trust region saves Levenberg-Marquardt's ramp-up (1.5-1.7x faster on the fountain sets, the same
-# jackknife to 0.3 %).
-_FROM_THE_OPTIMUM = 1e8
 
 
 def _kmeans(xyz: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 20) -> np.ndarray:
@@ -110,7 +106,7 @@ def _refit_log_focals(rec: pycolmap.Reconstruction, removals: list[Callable[[pyc
         remove(part)
         seen = {part.images[i].camera_id for i in part.reg_image_ids()}
         summary, _ = bundle_adjust(part, refine_pp=refine_pp, options=o, num_threads=num_threads,
-                                   initial_trust_region=_FROM_THE_OPTIMUM)
+                                   initial_trust_region=FROM_THE_OPTIMUM)
         if not summary.is_solution_usable():
             return None
         for j, cid in enumerate(cams):

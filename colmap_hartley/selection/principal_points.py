@@ -15,7 +15,7 @@ from colmap_hartley.selection.cameras import mean_focal
 from colmap_hartley.selection.decisions import Choice, Decision, DecisionKind
 from colmap_hartley.selection.observations import Observations
 from colmap_hartley.selection.options import SelectionOptions
-from colmap_hartley.selection.refine import Fit, intrinsic_covariance, refine
+from colmap_hartley.selection.refine import FROM_THE_OPTIMUM, Fit, intrinsic_covariance, refine
 from colmap_hartley.selection.statistics import NestedTest, nested_test
 from colmap_hartley.serialize import jsonable
 
@@ -167,7 +167,7 @@ def _all_free(fixed: Fit, *, obs: Observations, options: SelectionOptions, num_t
     """Every principal point free: the fit (with standard errors where it improves the model), its
     test against `fixed` (None: the fit failed) and the noise sigma."""
     free = refine(fixed.rec, "pp free", obs=obs, refine_pp=True, options=options, num_threads=num_threads,
-                  covariance=False)
+                  covariance=False, initial_trust_region=FROM_THE_OPTIMUM)  # from the centre fit's optimum
     test = nested_test(fixed, free, alpha=options.alpha) if free.usable else None
     if test is not None and test.prefers_large:
         # the standard errors only where the model asks for free principal points: most keep the centre

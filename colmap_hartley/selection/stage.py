@@ -27,7 +27,7 @@ from colmap_hartley.selection.mapper import MapperRun, mapper_refinement
 from colmap_hartley.selection.observations import TrimStats, observations, residuals, trim_outliers
 from colmap_hartley.selection.options import SelectionOptions
 from colmap_hartley.selection.principal_points import select_principal_points
-from colmap_hartley.selection.refine import refine
+from colmap_hartley.selection.refine import FROM_THE_OPTIMUM, refine
 from colmap_hartley.selection.subsample import subsample_for_selection
 from colmap_hartley.serialize import jsonable
 
@@ -146,7 +146,8 @@ def select_model(rec: pycolmap.Reconstruction, options: SelectionOptions, *, num
         out.mapper.append(Staged(SelectionStage.CAMERAS_SPLIT, run))
         sub, obs = subsample_for_selection(rec, options, seed)
         out.observations_used = len(obs.image_ids)
-        fit = refine(sub, "pp at centre", obs=obs, options=options, num_threads=num_threads)
+        fit = refine(sub, "pp at centre", obs=obs, options=options, num_threads=num_threads,
+                     initial_trust_region=FROM_THE_OPTIMUM)  # the mapper's optimum
     fit, dpp = select_principal_points(fit, options, num_threads=num_threads, obs=obs)
     out.decisions.append(dpp)
     out.model = rec if obs.subsampled else fit.rec
