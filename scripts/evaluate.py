@@ -277,7 +277,7 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
     sizes = {n: (r.width, r.height) for n, r in database.read_images(db).items()}
     res: dict = {"method": method, "ok": True, "error": None, "timings_s": {}, "focal_before": {},
                  "focal_status": {}, "focal_sigma": {}, "focal_ok": {}, "focal_final_sigma": {},
-           "focal_final_ok": {}, "notes": [], "models": {}}
+                 "focal_final_ok": {}, "notes": [], "models": {}}
     pycolmap.set_random_seed(SEED)
     t0 = time.perf_counter()
     try:
@@ -302,7 +302,7 @@ def run_method(method: str, s: ImageSet, names: list[str], sub_db: Path, work: P
             # a collection the pipeline split into scenes: the largest scene's report, every scene's models
             scenes = [(r, work / "out" / f"scene{i}") for i, r in enumerate(report.scenes) if r is not None] \
                 if isinstance(report, CollectionReport) else [(report, work / "out")]
-            main = max(scenes, key=lambda s: s[0].registered_images)[0] if scenes else None
+            main = max((r for r, _ in scenes), key=lambda r: r.registered_images, default=None)
             seed = None if main is None else main.seed.seed  # None when COLMAP picked its own seed
             res["initial_pair"] = None if seed is None else [seed.name1, seed.name2]
             res["camera_groups"] = None if main is None else main.camera_groups

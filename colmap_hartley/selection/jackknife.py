@@ -34,7 +34,6 @@ from colmap_hartley.selection.subsample import subsample_tracks
 __all__ = ["correlated_focal_variances"]
 
 
-
 def _kmeans(xyz: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 20) -> np.ndarray:
     """The block of each point: Lloyd's k-means from a k-means++ start (numpy; scipy.cluster costs
     more to import than this takes)."""

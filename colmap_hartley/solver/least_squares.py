@@ -66,10 +66,10 @@ def levenberg_marquardt(fun: Callable[[np.ndarray], np.ndarray], x0: np.ndarray,
     r = fun(x)
     nfev, cost = 1, robust_cost(r, loss, scale)
     damping, converged = 1e-3, False
-    h = np.sqrt(np.finfo(float).eps)
+    h, unit = np.sqrt(np.finfo(float).eps), np.eye(len(x))
     for _ in range(max_iterations):
         steps = h * np.maximum(1.0, np.abs(x))
-        J = np.stack([(fun(x + np.eye(len(x))[k] * steps[k]) - r) / steps[k] for k in range(len(x))], axis=1)
+        J = np.stack([(fun(x + unit[k] * steps[k]) - r) / steps[k] for k in range(len(x))], axis=1)
         nfev += len(x)
         w = _weights((r / scale) ** 2, loss)
         A, g = J.T @ (w[:, None] * J), J.T @ (w * r)
